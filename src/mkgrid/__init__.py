@@ -1,0 +1,20 @@
+"""mkgrid: adaptive grids by Monge-Kantorovich optimal transport.
+
+Quick use::
+
+    import mkgrid
+    result = mkgrid.solve(1, n=80)          # thesis Example 1
+    result.vertices                         # (81, 81, 2) new grid
+    result.diagnostics.error                # equidistribution error (4.5)
+"""
+
+from .density import Density
+from .errors import ConvergenceWarning, InputError, MassQuadratureWarning
+from .examples import EXAMPLES, exact_map, example
+from .grid import Grid
+from .solvers import METHODS, GridResult, NewtonOptions, ThesisOptions, solve
+
+__version__ = "0.1.0"
+
+__all__ = ["solve", "GridResult", "NewtonOptions", "ThesisOptions", "METHODS", "Density", "Grid",
+           "example", "EXAMPLES", "exact_map", "InputError", "MassQuadratureWarning", "ConvergenceWarning"]

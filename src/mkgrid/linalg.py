@@ -1,0 +1,198 @@
+r"""Linear-solver backends behind one small protocol.
+
+A backend turns a sparse matrix into a solve function::
+
+    solve = backend.setup(matrix)
+    x = solve(rhs, x0=None, rtol=1e-10)
+
+and counts its work in ``backend.stats``.  Two backends ship:
+
+* :class:`DirectSolver` -- sparse LU (SuperLU), the reference;
+* :class:`MultigridSolver` -- BiCGSTAB preconditioned by one geometric
+  V-cycle on the vertex grid (multilinear prolongation, Galerkin coarse
+  operators :math:`P^T A P`, symmetric Gauss-Seidel smoothing from PyAMG,
+  sparse LU on the coarsest grid).  It needs :math:`N` divisible by 2 down to a
+  coarse grid and falls back to PyAMG's classical AMG hierarchy otherwise.
+
+All matrices here are M-matrices (monotone stencils plus a non-negative
+diagonal shift), for which both converge robustly.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Protocol
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from .errors import InputError
+
+__all__ = ["LinearSolver", "DirectSolver", "MultigridSolver", "make_linear_solver", "prolongation"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SolverStats:
+    setups: int = 0
+    solves: int = 0
+    iterations: int = 0
+    setup_time: float = 0.0
+    solve_time: float = 0.0
+
+
+class LinearSolver(Protocol):
+    """What the nonlinear solvers need from a linear solver."""
+
+    name: str
+    stats: SolverStats
+
+    def setup(self, matrix: sp.spmatrix) -> Callable[..., np.ndarray]:
+        ...
+
+
+@dataclass
+class DirectSolver:
+    """Sparse LU factorisation (SuperLU via :func:`scipy.sparse.linalg.splu`)."""
+
+    name: str = "direct"
+    stats: SolverStats = field(default_factory=SolverStats)
+
+    def setup(self, matrix):
+        t = time.perf_counter()
+        lu = spla.splu(sp.csc_matrix(matrix), permc_spec="COLAMD")
+        self.stats.setups += 1
+        self.stats.setup_time += time.perf_counter() - t
+
+        def solve(rhs, x0=None, rtol=None):
+            t0 = time.perf_counter()
+            x = lu.solve(np.asarray(rhs, dtype=float))
+            self.stats.solves += 1
+            self.stats.solve_time += time.perf_counter() - t0
+            return x
+
+        return solve
+
+
+def _prolongation_1d(nc: int) -> sp.csr_matrix:
+    """Linear interpolation from ``nc + 1`` coarse to ``2 nc + 1`` fine vertices."""
+    nf = 2 * nc
+    rows, cols, vals = [], [], []
+    for i in range(nf + 1):
+        if i % 2 == 0:
+            rows.append(i), cols.append(i // 2), vals.append(1.0)
+        else:
+            rows += [i, i]
+            cols += [i // 2, i // 2 + 1]
+            vals += [0.5, 0.5]
+    return sp.csr_matrix((vals, (rows, cols)), shape=(nf + 1, nc + 1))
+
+
+@lru_cache(maxsize=16)
+def prolongation(nc: int, dim: int) -> sp.csr_matrix:
+    """Multilinear prolongation of vertex fields, ``(nc+1)**d -> (2nc+1)**d`` (``ij`` order)."""
+    P1 = _prolongation_1d(nc)
+    P = P1
+    for _ in range(dim - 1):
+        P = sp.kron(P, P1, format="csr")
+    return P
+
+
+@dataclass
+class MultigridSolver:
+    """BiCGSTAB with a geometric multigrid V-cycle preconditioner.
+
+    Parameters
+    ----------
+    n, dim : int
+        The vertex grid (``n`` cells per side) the matrices live on.
+    coarsest : int
+        Coarsen while the number of cells is even and above this.
+    maxiter : int
+        Most Krylov iterations per solve.
+    """
+
+    n: int
+    dim: int
+    coarsest: int = 4
+    maxiter: int = 200
+    name: str = "multigrid"
+    stats: SolverStats = field(default_factory=SolverStats)
+
+    def _hierarchy(self, A):
+        import pyamg
+        from pyamg.multilevel import MultilevelSolver
+        from pyamg.relaxation.smoothing import change_smoothers
+
+        sizes = [self.n]
+        while sizes[-1] % 2 == 0 and sizes[-1] // 2 >= self.coarsest:
+            sizes.append(sizes[-1] // 2)
+        if len(sizes) < 2:
+            return pyamg.ruge_stuben_solver(sp.csr_matrix(A), max_coarse=500)
+        levels = []
+        Ak = sp.csr_matrix(A)
+        for nc in sizes[1:]:
+            lvl = MultilevelSolver.Level()
+            P = prolongation(nc, self.dim)
+            lvl.A, lvl.P, lvl.R = Ak, P, P.T.tocsr()
+            levels.append(lvl)
+            Ak = (lvl.R @ Ak @ P).tocsr()
+            Ak.sort_indices()
+        last = MultilevelSolver.Level()
+        last.A = Ak
+        levels.append(last)
+        ml = MultilevelSolver(levels, coarse_solver="splu")
+        smoother = ("gauss_seidel", {"sweep": "symmetric"})
+        change_smoothers(ml, smoother, smoother)
+        return ml
+
+    def setup(self, matrix):
+        t = time.perf_counter()
+        A = sp.csr_matrix(matrix)
+        A.sort_indices()
+        ml = self._hierarchy(A)
+        M = ml.aspreconditioner(cycle="V")
+        self.stats.setups += 1
+        self.stats.setup_time += time.perf_counter() - t
+
+        def solve(rhs, x0=None, rtol=1e-10):
+            t0 = time.perf_counter()
+            count = [0]
+
+            def cb(_):
+                count[0] += 1
+
+            b = np.asarray(rhs, dtype=float)
+            x, info = spla.bicgstab(A, b, x0=x0, rtol=rtol, atol=0.0, maxiter=self.maxiter, M=M, callback=cb)
+            if info != 0:
+                log.warning("BiCGSTAB stopped after %d iterations without reaching rtol=%.1e", count[0], rtol)
+            self.stats.solves += 1
+            self.stats.iterations += count[0]
+            self.stats.solve_time += time.perf_counter() - t0
+            return x
+
+        return solve
+
+
+LINEAR_SOLVERS = ("auto", "direct", "multigrid")
+
+
+def make_linear_solver(name: str, n: int, dim: int) -> LinearSolver:
+    """Backend by name: ``"direct"``, ``"multigrid"`` or ``"auto"``.
+
+    ``"auto"`` takes the direct solver for 2-D grids up to 160 cells per side
+    and multigrid otherwise (measured in ``BENCHMARKS.md``).
+    """
+    if name == "auto":
+        name = "direct" if (dim == 2 and n <= 160) else "multigrid"
+    if name == "direct":
+        return DirectSolver()
+    if name == "multigrid":
+        return MultigridSolver(n, dim)
+    raise InputError(f"linear_solver must be one of {', '.join(LINEAR_SOLVERS)}, got {name!r}")

@@ -1,0 +1,279 @@
+r"""Monotone finite-difference stencils on the reflected vertex grid.
+
+The potential is split as :math:`u = \tfrac12|x|^2 + v`.  The Neumann condition
+(2.7), :math:`(\nabla u - x)\cdot n = 0`, is :math:`\partial_n v = 0`; it is
+imposed by reflecting :math:`v` evenly across every face (ghost value
+:math:`v_{-1} = v_1`, :math:`v_{N+1} = v_{N-1}` along each axis, applied to each
+coordinate of a ghost index separately, so corners and edges are reflected
+too).  Because the quadratic part is differentiated exactly by every stencil
+used here, the discrete Hessian is :math:`H = I + D^2_h v`.
+
+Reflection only adds coefficients of equal sign into mirrored columns, so a
+stencil that is monotone in the interior stays monotone at faces, edges and
+corners: the assembled matrix keeps non-positive off-diagonal entries and zero
+row sums.
+
+Every operator is available matrix-free (:func:`apply_operator`) and
+assembled (:class:`StencilPattern`); tests check that the two agree.
+
+Notes
+-----
+For a control matrix :math:`A = (\alpha_{kl})` the linear operator of the
+policy (3.14)/(3.32) is
+
+.. math::
+
+    L_A U = -\sum_k \alpha_{kk} D_{kk} U
+            - 2 \sum_{k<l} \alpha_{kl} D^{(\sigma_{kl})}_{kl} U ,
+
+with the 7-point cross stencil (3.11)/(3.18) (:math:`\sigma = +1`, along
+:math:`e_k + e_l`) where :math:`\alpha_{kl} \ge 0` and (3.13)/(3.19)
+(:math:`\sigma=-1`, along :math:`e_k - e_l`) where :math:`\alpha_{kl} < 0`.
+Its coefficients, times :math:`h^2`, are
+
+* centre: :math:`2\sum_k \alpha_{kk} - 2\sum_{k<l}|\alpha_{kl}|`,
+* :math:`\pm e_k`: :math:`-\alpha_{kk} + \sum_{l\ne k} |\alpha_{kl}|`,
+* :math:`\pm(e_k + e_l)`: :math:`-\max(\alpha_{kl}, 0)`,
+* :math:`\pm(e_k - e_l)`: :math:`-\max(-\alpha_{kl}, 0)`.
+
+They are monotone exactly when :math:`\alpha_{kk} \ge \sum_{l \ne k}|\alpha_{kl}|`
+(conditions (3.10), (3.12) and (3.24)-(3.31), whose printed coefficient lists
+contain sign typos; see ``docs/method.md``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cache, lru_cache
+
+import numpy as np
+import scipy.sparse as sp
+
+from .grid import Grid
+
+__all__ = [
+    "offsets",
+    "reflect_pad",
+    "second_differences",
+    "gradient",
+    "hessian",
+    "operator_coefficients",
+    "apply_operator",
+    "StencilPattern",
+    "pattern",
+    "monotone_violations",
+]
+
+
+@cache
+def offsets(dim: int) -> np.ndarray:
+    """Stencil offsets: centre, ``+-e_k``, then per pair ``+-(e_k+e_l)``, ``+-(e_k-e_l)``.
+
+    9 points in 2-D, 19 in 3-D.
+    """
+    eye = np.eye(dim, dtype=int)
+    offs = [np.zeros(dim, dtype=int)]
+    for k in range(dim):
+        offs += [eye[k], -eye[k]]
+    for k in range(dim):
+        for l in range(k + 1, dim):
+            offs += [eye[k] + eye[l], -(eye[k] + eye[l]), eye[k] - eye[l], -(eye[k] - eye[l])]
+    out = np.array(offs)
+    out.setflags(write=False)
+    return out
+
+
+def _axis_slot(k: int, sign: int) -> int:
+    return 1 + 2 * k + (0 if sign > 0 else 1)
+
+
+def _pair_slot(dim: int, p: int, which: int) -> int:
+    """Slot of pair ``p``: which = 0: +(e_k+e_l), 1: -(e_k+e_l), 2: +(e_k-e_l), 3: -(e_k-e_l)."""
+    return 1 + 2 * dim + 4 * p + which
+
+
+def reflect_pad(v: np.ndarray) -> np.ndarray:
+    """Pad a vertex field by one ghost layer, reflected evenly across each face."""
+    return np.pad(v, 1, mode="reflect")
+
+
+def _shifted(vp: np.ndarray, off) -> np.ndarray:
+    """View of the padded field ``vp`` shifted by ``off`` (original shape)."""
+    idx = tuple(slice(1 + o, vp.shape[k] - 1 + o) for k, o in enumerate(off))
+    return vp[idx]
+
+
+def second_differences(v: np.ndarray, h: float):
+    r"""Second differences of a vertex field with even reflection.
+
+    Returns
+    -------
+    diag : ndarray, shape ``v.shape + (d,)``
+        :math:`D_{kk} v`, (3.8)-(3.9), (3.15)-(3.17).
+    cross_plus, cross_minus : ndarray, shape ``v.shape + (P,)``
+        The cross differences (3.11)/(3.18), (3.20), (3.22) (along
+        :math:`e_k+e_l`) and (3.13)/(3.19), (3.21), (3.23) (along
+        :math:`e_k-e_l`) for the pairs ``k < l``.
+    """
+    d = v.ndim
+    vp = reflect_pad(v)
+    eye = np.eye(d, dtype=int)
+    c = v
+    axis_sum = [_shifted(vp, eye[k]) + _shifted(vp, -eye[k]) for k in range(d)]
+    diag = np.stack([(s - 2 * c) for s in axis_sum], axis=-1) / h**2
+    plus, minus = [], []
+    for k in range(d):
+        for l in range(k + 1, d):
+            a = _shifted(vp, eye[k] + eye[l]) + _shifted(vp, -eye[k] - eye[l])
+            b = _shifted(vp, eye[k] - eye[l]) + _shifted(vp, -eye[k] + eye[l])
+            plus.append((2 * c + a - axis_sum[k] - axis_sum[l]) / (2 * h**2))
+            minus.append((-2 * c - b + axis_sum[k] + axis_sum[l]) / (2 * h**2))
+    return diag, np.stack(plus, axis=-1), np.stack(minus, axis=-1)
+
+
+def hessian(diag: np.ndarray, cross: np.ndarray) -> np.ndarray:
+    r"""Assemble :math:`H = I + D^2_h v` from diagonal and chosen cross differences."""
+    d = diag.shape[-1]
+    H = np.empty(diag.shape[:-1] + (d, d))
+    p = 0
+    for k in range(d):
+        H[..., k, k] = 1.0 + diag[..., k]
+        for l in range(k + 1, d):
+            H[..., k, l] = H[..., l, k] = cross[..., p]
+            p += 1
+    return H
+
+
+def gradient(v: np.ndarray, h: float) -> np.ndarray:
+    """Central-difference gradient with even reflection (zero normal part on faces)."""
+    d = v.ndim
+    vp = reflect_pad(v)
+    eye = np.eye(d, dtype=int)
+    return np.stack([(_shifted(vp, eye[k]) - _shifted(vp, -eye[k])) / (2 * h) for k in range(d)], axis=-1)
+
+
+def operator_coefficients(controls: np.ndarray, h: float, drift: np.ndarray | None = None) -> np.ndarray:
+    r"""Coefficients of :math:`L_A` (and an optional upwind drift) per stencil offset.
+
+    Parameters
+    ----------
+    controls : ndarray, shape ``grid.shape + (d, d)``
+        Symmetric control matrices :math:`A`.
+    h : float
+        Grid spacing.
+    drift : ndarray, shape ``grid.shape + (d,)``, optional
+        Coefficients :math:`c` of a first-order term :math:`c\cdot\nabla w`,
+        discretised upwind (backward where :math:`c_k>0`, forward where
+        :math:`c_k<0`) so that the M-matrix signs are kept.
+
+    Returns
+    -------
+    ndarray, shape ``grid.shape + (n_offsets,)``
+        Coefficient of each offset of :func:`offsets`.
+    """
+    d = controls.shape[-1]
+    P = d * (d - 1) // 2
+    coef = np.zeros(controls.shape[:-2] + (1 + 2 * d + 4 * P,))
+    inv_h2 = 1.0 / h**2
+    absum = np.zeros(controls.shape[:-2] + (d,))
+    p = 0
+    for k in range(d):
+        for l in range(k + 1, d):
+            a = controls[..., k, l]
+            ap, am = np.maximum(a, 0.0), np.maximum(-a, 0.0)
+            coef[..., _pair_slot(d, p, 0)] = coef[..., _pair_slot(d, p, 1)] = -ap * inv_h2
+            coef[..., _pair_slot(d, p, 2)] = coef[..., _pair_slot(d, p, 3)] = -am * inv_h2
+            absum[..., k] += ap + am
+            absum[..., l] += ap + am
+            p += 1
+    centre = 0.0
+    for k in range(d):
+        axis = (-controls[..., k, k] + absum[..., k]) * inv_h2
+        coef[..., _axis_slot(k, +1)] = axis
+        coef[..., _axis_slot(k, -1)] = axis
+        centre = centre + 2 * controls[..., k, k] - absum[..., k]
+    coef[..., 0] = centre * inv_h2
+    if drift is not None:
+        for k in range(d):
+            c = drift[..., k]
+            coef[..., 0] += np.abs(c) / h
+            coef[..., _axis_slot(k, +1)] += np.minimum(c, 0.0) / h
+            coef[..., _axis_slot(k, -1)] -= np.maximum(c, 0.0) / h
+    return coef
+
+
+def apply_operator(controls: np.ndarray, v: np.ndarray, h: float, drift: np.ndarray | None = None) -> np.ndarray:
+    """Matrix-free :math:`L_A v` (plus the upwind drift term), reflected at faces."""
+    coef = operator_coefficients(controls, h, drift)
+    vp = reflect_pad(v)
+    out = np.zeros_like(v, dtype=float)
+    for j, off in enumerate(offsets(v.ndim)):
+        out += coef[..., j] * _shifted(vp, off)
+    return out
+
+
+def monotone_violations(controls: np.ndarray, rtol: float = 1e-10) -> np.ndarray:
+    r"""Vertices where the selected stencil is not monotone.
+
+    A vertex violates (3.10)/(3.12) (2-D) or every one of (3.24)-(3.31) (3-D)
+    exactly when :math:`\alpha_{kk} < \sum_{l\ne k}|\alpha_{kl}|` for some
+    :math:`k` (the sign conditions hold by construction of the stencil choice).
+    """
+    diag = np.diagonal(controls, axis1=-2, axis2=-1)
+    off = np.abs(controls).sum(axis=-1) - np.abs(diag)
+    return np.any(diag < off - rtol, axis=-1)
+
+
+@dataclass(frozen=True)
+class StencilPattern:
+    """Fixed CSR sparsity of the reflected stencil on one grid.
+
+    The pattern (with reflected columns merged) is built once per grid; every
+    assembly afterwards only scatters values with one ``bincount``.
+    """
+
+    grid: Grid
+    indptr: np.ndarray
+    indices: np.ndarray
+    scatter: np.ndarray
+    diagonal: np.ndarray
+
+    @property
+    def nnz(self) -> int:
+        return self.indices.size
+
+    def assemble(self, coefficients: np.ndarray) -> sp.csr_matrix:
+        """CSR matrix from per-offset coefficients (as from :func:`operator_coefficients`)."""
+        data = np.bincount(self.scatter, weights=coefficients.reshape(-1), minlength=self.nnz)
+        n = self.grid.size
+        return sp.csr_matrix((data, self.indices, self.indptr), shape=(n, n))
+
+
+@lru_cache(maxsize=8)
+def pattern(grid: Grid) -> StencilPattern:
+    """The (cached) :class:`StencilPattern` of ``grid``."""
+    d, N = grid.dim, grid.n
+    offs = offsets(d)
+    idx = np.indices(grid.shape).reshape(d, -1)
+    cols = np.empty((idx.shape[1], len(offs)), dtype=np.int64)
+    for j, off in enumerate(offs):
+        c = idx + off[:, None]
+        c = np.where(c < 0, -c, c)
+        c = np.where(c > N, 2 * N - c, c)
+        cols[:, j] = np.ravel_multi_index(tuple(c), grid.shape)
+    order = np.argsort(cols, axis=1, kind="stable")
+    sc = np.take_along_axis(cols, order, axis=1)
+    new = np.ones_like(sc, dtype=bool)
+    new[:, 1:] = sc[:, 1:] != sc[:, :-1]
+    pos = np.cumsum(new, axis=1) - 1
+    counts = pos[:, -1] + 1
+    indptr = np.zeros(idx.shape[1] + 1, dtype=np.int64)
+    np.cumsum(counts, out=indptr[1:])
+    indices = sc[new]
+    inverse = np.empty_like(cols)
+    np.put_along_axis(inverse, order, indptr[:-1, None] + pos, axis=1)
+    scatter = inverse.reshape(-1)
+    diagonal = inverse[:, 0].copy()
+    for a in (indptr, indices, scatter, diagonal):
+        a.setflags(write=False)
+    return StencilPattern(grid, indptr, indices, scatter, diagonal)
