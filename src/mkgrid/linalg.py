@@ -186,11 +186,11 @@ LINEAR_SOLVERS = ("auto", "direct", "multigrid")
 def make_linear_solver(name: str, n: int, dim: int) -> LinearSolver:
     """Backend by name: ``"direct"``, ``"multigrid"`` or ``"auto"``.
 
-    ``"auto"`` takes the direct solver for 2-D grids up to 160 cells per side
+    ``"auto"`` takes the direct solver for 2-D grids up to 100 cells per side
     and multigrid otherwise (measured in ``BENCHMARKS.md``).
     """
     if name == "auto":
-        name = "direct" if (dim == 2 and n <= 160) else "multigrid"
+        name = "direct" if (dim == 2 and n <= 100) else "multigrid"
     if name == "direct":
         return DirectSolver()
     if name == "multigrid":

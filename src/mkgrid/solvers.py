@@ -33,8 +33,9 @@ Methods
     :math:`\partial\mu/\partial H = -A` and
     :math:`\partial\mu/\partial(\nabla u) = -(\det A\,f)^{1/n}\nabla\log\rho'`,
     so :math:`\beta = (\det A\,f)^{1/n}\nabla\log\rho'(\nabla u)`, discretised
-    upwind so that :math:`K` stays an M-matrix (normal components vanish on
-    faces, where :math:`\partial_n v = 0`).  A backtracking line search on the
+    by central differences where they keep :math:`K` an M-matrix and upwind
+    elsewhere (normal components vanish on faces, where
+    :math:`\partial_n v = 0`).  A backtracking line search on the
     RMS of :math:`\mu - \kappa` globalises the step; coarse-to-fine
     (nested) iteration provides the initial guess.
 ``"policy"``
@@ -248,7 +249,7 @@ class Problem:
             for k in range(self.grid.dim):
                 beta[..., k] = np.where(self.grid.boundary_normal_mask(k), 0.0, beta[..., k])
             c = -beta
-        coef = operator_coefficients(state.field.controls, self.grid.h, c)
+        coef = operator_coefficients(state.field.controls, self.grid.h, c, scheme="hybrid")
         K = self.pattern.assemble(coef)
         if shift:
             K.data[self.pattern.diagonal] += shift

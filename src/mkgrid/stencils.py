@@ -152,7 +152,8 @@ def gradient(v: np.ndarray, h: float) -> np.ndarray:
     return np.stack([(_shifted(vp, eye[k]) - _shifted(vp, -eye[k])) / (2 * h) for k in range(d)], axis=-1)
 
 
-def operator_coefficients(controls: np.ndarray, h: float, drift: np.ndarray | None = None) -> np.ndarray:
+def operator_coefficients(controls: np.ndarray, h: float, drift: np.ndarray | None = None,
+                          scheme: str = "upwind") -> np.ndarray:
     r"""Coefficients of :math:`L_A` (and an optional upwind drift) per stencil offset.
 
     Parameters
@@ -165,6 +166,12 @@ def operator_coefficients(controls: np.ndarray, h: float, drift: np.ndarray | No
         Coefficients :math:`c` of a first-order term :math:`c\cdot\nabla w`,
         discretised upwind (backward where :math:`c_k>0`, forward where
         :math:`c_k<0`) so that the M-matrix signs are kept.
+    scheme : {"upwind", "hybrid"}
+        ``"hybrid"`` uses central differences for the drift wherever they keep
+        the off-diagonal signs (cell Peclet condition), upwind elsewhere.
+        Central differences are the exact derivative of the residual, whose
+        :math:`\nabla_h u` is central, so Newton steps built with them converge
+        faster; upwind alone is only :math:`O(h)`-accurate.
 
     Returns
     -------
@@ -196,15 +203,23 @@ def operator_coefficients(controls: np.ndarray, h: float, drift: np.ndarray | No
     if drift is not None:
         for k in range(d):
             c = drift[..., k]
-            coef[..., 0] += np.abs(c) / h
-            coef[..., _axis_slot(k, +1)] += np.minimum(c, 0.0) / h
-            coef[..., _axis_slot(k, -1)] -= np.maximum(c, 0.0) / h
+            plus, minus = coef[..., _axis_slot(k, +1)], coef[..., _axis_slot(k, -1)]
+            central = np.zeros(c.shape, dtype=bool)
+            if scheme == "hybrid":
+                central = (plus + np.abs(c) / (2 * h) <= 0) & (minus + np.abs(c) / (2 * h) <= 0)
+            elif scheme != "upwind":
+                raise ValueError(f"scheme must be 'upwind' or 'hybrid', got {scheme!r}")
+            up_p, up_m = np.minimum(c, 0.0) / h, -np.maximum(c, 0.0) / h
+            coef[..., 0] += np.where(central, 0.0, np.abs(c) / h)
+            coef[..., _axis_slot(k, +1)] = plus + np.where(central, c / (2 * h), up_p)
+            coef[..., _axis_slot(k, -1)] = minus + np.where(central, -c / (2 * h), up_m)
     return coef
 
 
-def apply_operator(controls: np.ndarray, v: np.ndarray, h: float, drift: np.ndarray | None = None) -> np.ndarray:
-    """Matrix-free :math:`L_A v` (plus the upwind drift term), reflected at faces."""
-    coef = operator_coefficients(controls, h, drift)
+def apply_operator(controls: np.ndarray, v: np.ndarray, h: float, drift: np.ndarray | None = None,
+                   scheme: str = "upwind") -> np.ndarray:
+    """Matrix-free :math:`L_A v` (plus the drift term), reflected at faces."""
+    coef = operator_coefficients(controls, h, drift, scheme)
     vp = reflect_pad(v)
     out = np.zeros_like(v, dtype=float)
     for j, off in enumerate(offsets(v.ndim)):
