@@ -51,6 +51,8 @@ from itertools import product
 
 import numpy as np
 
+from ._optional import available, require
+
 __all__ = [
     "optimal_value",
     "ControlField",
@@ -282,7 +284,8 @@ class ControlField:
     constrained: np.ndarray
 
 
-def optimal_controls(diag, cross_plus, cross_minus, f, *, sign_tol: float = 1e-12) -> ControlField:
+def optimal_controls(diag, cross_plus, cross_minus, f, *, sign_tol: float = 1e-12,
+                     backend: str = "auto") -> ControlField:
     r"""Exact discrete maximum of (3.14)/(3.32) over controls and stencils.
 
     Parameters
@@ -298,12 +301,21 @@ def optimal_controls(diag, cross_plus, cross_minus, f, *, sign_tol: float = 1e-1
         Slack of the sign test: an optimum with :math:`\sigma\alpha_{kl}`
         above ``-sign_tol`` counts as admissible and the offending entry is
         set to zero, so the stencil used always matches the control.
+    backend : {"auto", "numpy", "numba"}
+        In 3-D, ``"numba"`` runs the compiled per-vertex kernel of
+        :mod:`mkgrid._kernels` (same algorithm; tested against this NumPy
+        reference); ``"auto"`` uses it when numba is installed.
 
     Returns
     -------
     ControlField
     """
     from .stencils import hessian
+
+    if backend not in ("auto", "numpy", "numba"):
+        raise ValueError(f"backend must be 'auto', 'numpy' or 'numba', got {backend!r}")
+    if diag.shape[-1] == 3 and backend != "numpy" and (backend == "numba" or available("numba")):
+        return _optimal_controls_numba(diag, cross_plus, cross_minus, f, sign_tol)
 
     f = np.asarray(f, dtype=float)
     shape = f.shape
@@ -390,6 +402,22 @@ def optimal_controls(diag, cross_plus, cross_minus, f, *, sign_tol: float = 1e-1
         best_A[..., k, l] = best_A[..., l, k] = np.where(wrong, 0.0, best_A[..., k, l])
     source = d * np.maximum(_det(best_A) * f, 0.0) ** (1.0 / d)
     return ControlField(best, best_A, best_H, source, constrained)
+
+
+def _optimal_controls_numba(diag, cross_plus, cross_minus, f, sign_tol):
+    require("numba")
+    from ._kernels import optimal_controls_3d
+
+    shape = np.shape(f)
+    combos = np.array(list(product((1, -1), repeat=3)), dtype=np.int64)
+    faces = np.array([sg for sg in product((1, -1, 0), repeat=3) if 0 in sg], dtype=np.int64)
+    value, A, H, constrained = optimal_controls_3d(
+        np.ascontiguousarray(diag.reshape(-1, 3)), np.ascontiguousarray(cross_plus.reshape(-1, 3)),
+        np.ascontiguousarray(cross_minus.reshape(-1, 3)), np.ascontiguousarray(np.reshape(f, -1), dtype=float),
+        float(sign_tol), combos, faces)
+    A = A.reshape(shape + (3, 3))
+    source = 3.0 * np.cbrt(np.maximum(_det(A) * f, 0.0))
+    return ControlField(value.reshape(shape), A, H.reshape(shape + (3, 3)), source, constrained.reshape(shape))
 
 
 def _face_patterns(P):

@@ -108,14 +108,15 @@ def _evaluate(node, env):
             r = _COMPARE[type(op)](left, right)
             result = r if result is None else np.logical_and(result, r)
             left = right
-        return result
+        # comparisons count as 0/1, as in Python arithmetic: (x > .5) + (y > .5) can be 2
+        return np.asarray(result, dtype=float)
     if isinstance(node, ast.BoolOp):
         vals = [_evaluate(v, env) for v in node.values]
         fn = np.logical_and if isinstance(node.op, ast.And) else np.logical_or
         out = vals[0]
         for v in vals[1:]:
             out = fn(out, v)
-        return out
+        return np.asarray(out, dtype=float)
     if isinstance(node, ast.IfExp):
         return np.where(_evaluate(node.test, env), _evaluate(node.body, env), _evaluate(node.orelse, env))
     if isinstance(node, ast.Call):
@@ -148,7 +149,8 @@ def compile_expression(text: str, dim: int):
     try:
         tree = ast.parse(text.strip(), mode="eval")
     except SyntaxError as exc:
-        raise InputError(f"density expression {text!r} does not parse: {exc.msg} at column {exc.offset}") from None
+        where = f"at column {exc.offset}" if exc.offset and exc.offset <= len(text.strip()) else "at the end"
+        raise InputError(f"density expression {text!r} does not parse: {exc.msg} {where}") from None
     variables = _VARIABLES[:dim]
     _Checker(variables, text).visit(tree)
 

@@ -122,8 +122,12 @@ class MultigridSolver:
     dim: int
     coarsest: int = 4
     maxiter: int = 200
+    reuse: bool = True
     name: str = "multigrid"
     stats: SolverStats = field(default_factory=SolverStats)
+    _preconditioner: object = field(default=None, repr=False)
+    _built_iterations: float = field(default=float("inf"), repr=False)
+    _last_iterations: float = field(default=float("inf"), repr=False)
 
     def _hierarchy(self, A):
         import pyamg
@@ -148,17 +152,28 @@ class MultigridSolver:
         last.A = Ak
         levels.append(last)
         ml = MultilevelSolver(levels, coarse_solver="splu")
-        smoother = ("gauss_seidel", {"sweep": "symmetric"})
-        change_smoothers(ml, smoother, smoother)
+        # one forward sweep before, one backward sweep after: a symmetric cycle
+        change_smoothers(ml, ("gauss_seidel", {"sweep": "forward"}), ("gauss_seidel", {"sweep": "backward"}))
         return ml
 
     def setup(self, matrix):
+        """Prepare solves with ``matrix``.
+
+        With ``reuse``, the V-cycle of an earlier matrix (same grid) is kept as
+        the preconditioner while it still works: it is rebuilt once a solve
+        needs more than twice the iterations, plus two, of the first solve
+        after the last rebuild.  The Krylov iteration always uses the new matrix,
+        so reuse changes the cost, never the answer.
+        """
         t = time.perf_counter()
         A = sp.csr_matrix(matrix)
         A.sort_indices()
-        ml = self._hierarchy(A)
-        M = ml.aspreconditioner(cycle="V")
-        self.stats.setups += 1
+        stale = self._last_iterations > 2 * self._built_iterations + 2
+        if self._preconditioner is None or not self.reuse or stale:
+            self._preconditioner = self._hierarchy(A).aspreconditioner(cycle="V")
+            self._built_iterations = float("inf")
+            self.stats.setups += 1
+        M = self._preconditioner
         self.stats.setup_time += time.perf_counter() - t
 
         def solve(rhs, x0=None, rtol=1e-10):
@@ -172,6 +187,9 @@ class MultigridSolver:
             x, info = spla.bicgstab(A, b, x0=x0, rtol=rtol, atol=0.0, maxiter=self.maxiter, M=M, callback=cb)
             if info != 0:
                 log.warning("BiCGSTAB stopped after %d iterations without reaching rtol=%.1e", count[0], rtol)
+            if self._built_iterations == float("inf"):
+                self._built_iterations = count[0]
+            self._last_iterations = count[0]
             self.stats.solves += 1
             self.stats.iterations += count[0]
             self.stats.solve_time += time.perf_counter() - t0

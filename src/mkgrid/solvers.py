@@ -58,7 +58,7 @@ from __future__ import annotations
 import logging
 import resource
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
@@ -96,7 +96,14 @@ class NewtonOptions:
     Parameters
     ----------
     tol : float
-        Stop when :math:`\\max_i|\\mu_i - \\kappa|` is at most ``tol``.
+        Stop when :math:`\\max_i|\\mu_i - \\kappa|` is at most ``tol``.  The
+        default 1e-5 reproduces the equidistribution error of a solve to 1e-12
+        to three significant digits (measured on Examples 1-4, 6; see
+        ``docs/method.md``) and the vertices to about 1e-6.
+    coarse_tol : float
+        Tolerance of the coarse levels of a nested solve (they only provide
+        the initial guess, whose error is dominated by the coarse grid's
+        discretisation error).
     maxiter : int
         Most iterations on the finest grid.
     linearize_density : bool
@@ -111,7 +118,8 @@ class NewtonOptions:
         ``"auto"``, ``"direct"`` or ``"multigrid"``.
     """
 
-    tol: float = 1e-9
+    tol: float = 1e-5
+    coarse_tol: float = 1e-3
     maxiter: int = 50
     linearize_density: bool = True
     nested: bool = True
@@ -120,6 +128,7 @@ class NewtonOptions:
 
     def __post_init__(self):
         _check_positive("tol", self.tol)
+        _check_positive("coarse_tol", self.coarse_tol)
         _check_positive("maxiter", self.maxiter, integer=True)
         for name in ("linearize_density", "nested", "line_search"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
@@ -244,8 +253,10 @@ class Problem:
         t = time.perf_counter()
         c = None
         if drift:
+            # a quarter-cell central difference: accurate for smooth densities
+            # and bounded by ~jump/h where the density jumps (Example 6)
             beta = (state.field.source / self.grid.dim)[..., None] * self.density.log_gradient(
-                np.clip(state.vertices, 0.0, 1.0))
+                np.clip(state.vertices, 0.0, 1.0), step=self.grid.h / 4)
             for k in range(self.grid.dim):
                 beta[..., k] = np.where(self.grid.boundary_normal_mask(k), 0.0, beta[..., k])
             c = -beta
@@ -393,6 +404,7 @@ def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, back
     ones = np.ones(grid.size)
     p = problem.pin
     fevals = 0
+    y2 = None
     for it in range(opts.maxiter + 1):
         r = st.value - kappa
         res_max = float(np.max(np.abs(r)))
@@ -410,10 +422,13 @@ def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, back
         t = time.perf_counter()
         solve = backend.setup(K)
         problem.timer.setup += time.perf_counter() - t
-        rtol = min(1e-2, max(1e-12, 1e-2 * res_max))
+        # Eisenstat-Walker-type forcing: loose far from the solution, never
+        # tighter than what the stopping test needs
+        rtol = min(1e-2, max(res_max**2, 0.1 * opts.tol / res_max, 1e-10))
         t = time.perf_counter()
         y1 = solve(-r.ravel(), rtol=rtol)
-        y2 = solve(ones, rtol=rtol)
+        # K changes little between iterations: the last y2 is a good start
+        y2 = solve(ones, x0=y2, rtol=rtol)
         problem.timer.solve += time.perf_counter() - t
         dk = -y1[p] / y2[p]
         dv = (y1 + dk * y2).reshape(grid.shape)
@@ -475,7 +490,7 @@ def thesis_algorithm(problem: Problem, opts: ThesisOptions, v0: np.ndarray, back
             solve = backend.setup(K_lam)
             problem.timer.setup += time.perf_counter() - t
             t = time.perf_counter()
-            dv = solve(-R.ravel(), rtol=1e-12).reshape(problem.grid.shape)
+            dv = solve(-R.ravel(), rtol=1e-10).reshape(problem.grid.shape)
             problem.timer.solve += time.perf_counter() - t
             trial = problem.evaluate(st.v + dv)
             fevals += 1
@@ -507,7 +522,7 @@ def thesis_algorithm(problem: Problem, opts: ThesisOptions, v0: np.ndarray, back
                     opts.maxiter, fevals, history)
 
 
-def _run(grid: Grid, density: Density, method: str, opts, timer: Timer, coarse_history: list):
+def _run(grid: Grid, density: Density, method: str, opts, timer: Timer, coarse_history: list, level: int = 0):
     problem = Problem(grid, density, timer)
     backend = make_linear_solver(opts.linear_solver, grid.n, grid.dim)
     v0 = np.zeros(grid.shape)
@@ -516,9 +531,11 @@ def _run(grid: Grid, density: Density, method: str, opts, timer: Timer, coarse_h
     if opts.nested:
         coarse = grid.coarsened()
         if coarse is not None and coarse.n >= 8:
-            out, _ = _run(coarse, density, method, opts, timer, coarse_history)
+            out, _ = _run(coarse, density, method, opts, timer, coarse_history, level + 1)
             coarse_history.extend(out.history)
             v0 = refine_cubic(out.state.v)
+    if level:
+        opts = replace(opts, tol=max(opts.tol, opts.coarse_tol))
     return policy_iteration(problem, opts, v0, backend), backend
 
 
@@ -565,10 +582,10 @@ def solve(density=1, *, n: int = 80, dim: int | None = None, method: str = "newt
     grid = Grid(n, dim)
     opts = make_options(method, options)
     dens = as_density(density, dim)
+    dens.validate_on(grid.points, " (a grid vertex)")
+    dens.validate_on(grid.cell_centres, " (a cell centre)")
     t0 = time.perf_counter()
     unit = dens.normalized()
-    unit.validate_on(grid.points, " (a grid vertex)")
-    unit.validate_on(grid.cell_centres, " (a cell centre)")
     t_norm = time.perf_counter() - t0
     timer = Timer()
     coarse_history: list = []

@@ -49,6 +49,7 @@ from functools import cache, lru_cache
 import numpy as np
 import scipy.sparse as sp
 
+from ._optional import available, require
 from .grid import Grid
 
 __all__ = [
@@ -176,11 +177,13 @@ def operator_coefficients(controls: np.ndarray, h: float, drift: np.ndarray | No
     Returns
     -------
     ndarray, shape ``grid.shape + (n_offsets,)``
-        Coefficient of each offset of :func:`offsets`.
+        Coefficient of each offset of :func:`offsets` (a view of offset-major
+        storage, so that each offset's coefficients are contiguous).
     """
     d = controls.shape[-1]
     P = d * (d - 1) // 2
-    coef = np.zeros(controls.shape[:-2] + (1 + 2 * d + 4 * P,))
+    storage = np.zeros((1 + 2 * d + 4 * P,) + controls.shape[:-2])
+    coef = np.moveaxis(storage, 0, -1)
     inv_h2 = 1.0 / h**2
     absum = np.zeros(controls.shape[:-2] + (d,))
     p = 0
@@ -219,11 +222,11 @@ def operator_coefficients(controls: np.ndarray, h: float, drift: np.ndarray | No
 def apply_operator(controls: np.ndarray, v: np.ndarray, h: float, drift: np.ndarray | None = None,
                    scheme: str = "upwind") -> np.ndarray:
     """Matrix-free :math:`L_A v` (plus the drift term), reflected at faces."""
-    coef = operator_coefficients(controls, h, drift, scheme)
+    coef = np.moveaxis(operator_coefficients(controls, h, drift, scheme), -1, 0)
     vp = reflect_pad(v)
     out = np.zeros_like(v, dtype=float)
     for j, off in enumerate(offsets(v.ndim)):
-        out += coef[..., j] * _shifted(vp, off)
+        out += coef[j] * _shifted(vp, off)
     return out
 
 
@@ -244,13 +247,17 @@ class StencilPattern:
     """Fixed CSR sparsity of the reflected stencil on one grid.
 
     The pattern (with reflected columns merged) is built once per grid; every
-    assembly afterwards only scatters values with one ``bincount``.
+    assembly afterwards gathers each CSR entry's first contribution and adds
+    the few further ones that reflection folds into the same column (faces,
+    edges, corners).
     """
 
     grid: Grid
     indptr: np.ndarray
     indices: np.ndarray
-    scatter: np.ndarray
+    gather: np.ndarray
+    extra_slot: np.ndarray
+    extra_src: np.ndarray
     diagonal: np.ndarray
 
     @property
@@ -258,37 +265,71 @@ class StencilPattern:
         return self.indices.size
 
     def assemble(self, coefficients: np.ndarray) -> sp.csr_matrix:
-        """CSR matrix from per-offset coefficients (as from :func:`operator_coefficients`)."""
-        data = np.bincount(self.scatter, weights=coefficients.reshape(-1), minlength=self.nnz)
+        """CSR matrix from per-offset coefficients shaped ``grid.shape + (n_offsets,)``."""
+        w = np.moveaxis(coefficients, -1, 0).reshape(-1)
+        data = w[self.gather]
+        if self.extra_slot.size:
+            np.add.at(data, self.extra_slot, w[self.extra_src])
         n = self.grid.size
         return sp.csr_matrix((data, self.indices, self.indptr), shape=(n, n))
 
 
 @lru_cache(maxsize=8)
-def pattern(grid: Grid) -> StencilPattern:
-    """The (cached) :class:`StencilPattern` of ``grid``."""
+def pattern(grid: Grid, backend: str = "auto") -> StencilPattern:
+    """The (cached) :class:`StencilPattern` of ``grid``.
+
+    ``backend="numba"`` (or ``"auto"`` with numba installed) builds it in one
+    compiled pass; ``"numpy"`` is the vectorised reference, tested to agree.
+    """
+    if backend not in ("auto", "numpy", "numba"):
+        raise ValueError(f"backend must be 'auto', 'numpy' or 'numba', got {backend!r}")
+    if backend == "numba" or (backend == "auto" and available("numba")):
+        require("numba")
+        from ._kernels import build_pattern
+
+        arrays = build_pattern(grid.n, grid.dim, np.ascontiguousarray(offsets(grid.dim), dtype=np.int64))
+        for a in arrays:
+            a.setflags(write=False)
+        return StencilPattern(grid, *arrays)
     d, N = grid.dim, grid.n
     offs = offsets(d)
-    idx = np.indices(grid.shape).reshape(d, -1)
-    cols = np.empty((idx.shape[1], len(offs)), dtype=np.int64)
+    n_off = len(offs)
+    nv = grid.size
+    # reflected 1-D index of i + o for o in (-1, 0, 1); column = sum of strided parts
+    i = np.arange(N + 1)
+    refl = {o: np.abs(N - np.abs(N - (i + o))) for o in (-1, 0, 1)}
+    strides = [(N + 1) ** (d - 1 - k) for k in range(d)]
+    cols = np.empty((n_off,) + grid.shape, dtype=np.int64)
     for j, off in enumerate(offs):
-        c = idx + off[:, None]
-        c = np.where(c < 0, -c, c)
-        c = np.where(c > N, 2 * N - c, c)
-        cols[:, j] = np.ravel_multi_index(tuple(c), grid.shape)
-    order = np.argsort(cols, axis=1, kind="stable")
+        col = 0
+        for k in range(d):
+            shape = [1] * d
+            shape[k] = N + 1
+            col = col + (refl[int(off[k])] * strides[k]).reshape(shape)
+        cols[j] = col
+    cols = cols.reshape(n_off, nv).T
+    # interior rows share one column order (offsets sorted by linear index);
+    # only rows touching the boundary, where reflection reorders, are sorted
+    order = np.empty_like(cols)
+    order[:] = np.argsort(offs @ np.array(strides), kind="stable")
+    idx = np.indices(grid.shape).reshape(d, -1)
+    on_boundary = np.any((idx == 0) | (idx == N), axis=0)
+    order[on_boundary] = np.argsort(cols[on_boundary], axis=1, kind="stable")
     sc = np.take_along_axis(cols, order, axis=1)
     new = np.ones_like(sc, dtype=bool)
     new[:, 1:] = sc[:, 1:] != sc[:, :-1]
-    pos = np.cumsum(new, axis=1) - 1
-    counts = pos[:, -1] + 1
-    indptr = np.zeros(idx.shape[1] + 1, dtype=np.int64)
-    np.cumsum(counts, out=indptr[1:])
+    pos = np.cumsum(new, axis=1, dtype=np.int32) - 1
+    indptr = np.zeros(nv + 1, dtype=np.int64)
+    np.cumsum(pos[:, -1] + 1, out=indptr[1:])
     indices = sc[new]
-    inverse = np.empty_like(cols)
-    np.put_along_axis(inverse, order, indptr[:-1, None] + pos, axis=1)
-    scatter = inverse.reshape(-1)
-    diagonal = inverse[:, 0].copy()
-    for a in (indptr, indices, scatter, diagonal):
+    # offset-major flat index of each sorted entry: offset * nv + vertex
+    src = order * nv + np.arange(nv)[:, None]
+    gather = src[new]
+    extra = ~new
+    extra_slot = (indptr[:-1, None] + pos)[extra] if extra.any() else np.zeros(0, dtype=np.int64)
+    extra_src = src[extra]
+    centre = np.argmax(order == 0, axis=1)
+    diagonal = indptr[:-1] + pos[np.arange(nv), centre]
+    for a in (indptr, indices, gather, extra_slot, extra_src, diagonal):
         a.setflags(write=False)
-    return StencilPattern(grid, indptr, indices, scatter, diagonal)
+    return StencilPattern(grid, indptr, indices, gather, extra_slot, extra_src, diagonal)

@@ -1,0 +1,289 @@
+r"""Compiled (numba) kernel of the 3-D exact discrete maximum over controls and stencils.
+
+It computes what :func:`mkgrid.controls.optimal_controls` computes with NumPy
+(the tested reference), one vertex at a time: the eight stencil combinations in
+closed form, the weak-duality bound, and the faces only where the bound asks
+for them.  Imported only when numba is installed.
+
+Speed: :math:`\mu(H)` is 1-Lipschitz in :math:`H` (it is a maximum of
+:math:`-\mathrm{tr}(AH) + \dots` over :math:`A \succeq 0` with unit trace), so
+:math:`\mu(H') \le \mu(H) + \|H'-H\|_F`.  After the first combination (started
+from the Gershgorin bound) every other root starts there: right of its root,
+where Newton's iterates decrease monotonically, and typically one or two steps
+away, since the combinations differ by :math:`O(h^2)` in their cross entries.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+_PAIRS = np.array([[0, 1], [0, 2], [1, 2]])
+
+
+@njit(cache=True, inline="always")
+def _det3(a, b, c, x, y, z):
+    # symmetric [[a, x, y], [x, b, z], [y, z, c]]
+    return a * (b * c - z * z) - x * (x * c - z * y) + y * (x * z - b * y)
+
+
+@njit(cache=True)
+def _newton3(a, b, c, x, y, z, f, mu):
+    """Largest root of det(H + mu I) = f by monotone Newton from ``mu`` (right of the root)."""
+    c2 = a + b + c
+    c1 = a * b - x * x + a * c - y * y + b * c - z * z
+    c0 = _det3(a, b, c, x, y, z)
+    for _ in range(60):
+        p = ((mu + c2) * mu + c1) * mu + c0 - f
+        dp = (3.0 * mu + 2.0 * c2) * mu + c1
+        step = p / dp if dp > 0 else 0.0
+        if step < 0:
+            step = 0.0
+        mu -= step
+        if step <= 1e-15 * (1.0 + abs(mu)):
+            break
+    return mu
+
+
+@njit(cache=True, inline="always")
+def _gershgorin_start(a, b, c, x, y, z, f13):
+    return -min(a - abs(x) - abs(y), b - abs(x) - abs(z), c - abs(y) - abs(z)) + f13
+
+
+@njit(cache=True)
+def _inverse_into(a, b, c, x, y, z, out):
+    """out = adj(M) / tr(adj(M)) for the symmetric M = [[a, x, y], [x, b, z], [y, z, c]]."""
+    A00 = b * c - z * z
+    A11 = a * c - y * y
+    A22 = a * b - x * x
+    r = 1.0 / (A00 + A11 + A22)
+    out[0, 0] = A00 * r
+    out[1, 1] = A11 * r
+    out[2, 2] = A22 * r
+    out[0, 1] = out[1, 0] = (y * z - x * c) * r
+    out[0, 2] = out[2, 0] = (x * z - y * b) * r
+    out[1, 2] = out[2, 1] = (x * y - a * z) * r
+
+
+@njit(cache=True, inline="always")
+def _admissible_full(a, b, c, x, y, z, s0, s1, s2, tol):
+    """Sign test of A = adj(M)/tr(adj M) for M = H + mu I, without forming A (tr adj M > 0)."""
+    t = (b * c - z * z) + (a * c - y * y) + (a * b - x * x)
+    e = -tol * t
+    return s0 * (y * z - x * c) >= e and s1 * (x * z - y * b) >= e and s2 * (x * y - a * z) >= e
+
+
+@njit(cache=True)
+def _path_face(H, k, l, f, A):
+    """Face with pair (k, l) zero and the two others free; fills A, returns mu."""
+    m = 3 - k - l
+    Hkk, Hll, Hmm, Hkm, Hlm = H[k, k], H[l, l], H[m, m], H[k, m], H[l, m]
+    lo_k = 0.5 * (Hkk + Hmm) - np.hypot(0.5 * (Hkk - Hmm), Hkm)
+    lo_l = 0.5 * (Hll + Hmm) - np.hypot(0.5 * (Hll - Hmm), Hlm)
+    lo = max(-lo_k, -lo_l)
+    bb = Hmm + lo
+    mu = lo + max((2.0 * f * max(bb, 0.0)) ** 0.25, (2.0 * f) ** (1.0 / 3.0))
+    for _ in range(60):
+        dk = (Hkk + mu) * (Hmm + mu) - Hkm * Hkm
+        dl = (Hll + mu) * (Hmm + mu) - Hlm * Hlm
+        q = dk * dl - f * (Hmm + mu)
+        dq = (Hkk + Hmm + 2 * mu) * dl + dk * (Hll + Hmm + 2 * mu) - f
+        step = q / dq if dq > 0 else 0.0
+        if step < 0:
+            step = 0.0
+        mu -= step
+        if step <= 1e-15 * (1.0 + abs(mu)):
+            break
+    M = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            M[i, j] = H[i, j]
+        M[i, i] += mu
+    M[k, l] = M[l, k] = Hkm * Hlm / (Hmm + mu)
+    _inverse_into(M[0, 0], M[1, 1], M[2, 2], M[0, 1], M[0, 2], M[1, 2], A)
+    A[k, l] = 0.0
+    A[l, k] = 0.0
+    return mu
+
+
+@njit(cache=True, inline="always")
+def _admissible(A, s0, s1, s2, tol):
+    return s0 * A[0, 1] >= -tol and s1 * A[0, 2] >= -tol and s2 * A[1, 2] >= -tol
+
+
+@njit(cache=True)
+def _vertex(d, cp, cm, f, tol, combos, faces, A, H, best_A, best_H, mus, oks):
+    """Exact discrete maximum at one vertex; returns (value, constrained)."""
+    a, b, c = 1.0 + d[0], 1.0 + d[1], 1.0 + d[2]
+    f13 = f ** (1.0 / 3.0)
+    best = -np.inf
+    top = -np.inf
+    sig0 = sig1 = sig2 = 0
+    x0 = y0 = z0 = 0.0
+    mu0 = 0.0
+    for q in range(8):
+        s0, s1, s2 = combos[q, 0], combos[q, 1], combos[q, 2]
+        x = cp[0] if s0 > 0 else cm[0]
+        y = cp[1] if s1 > 0 else cm[1]
+        z = cp[2] if s2 > 0 else cm[2]
+        if q == 0:
+            start = _gershgorin_start(a, b, c, x, y, z, f13)
+        else:
+            start = mu0 + np.sqrt(2.0 * ((x - x0) ** 2 + (y - y0) ** 2 + (z - z0) ** 2))
+        mu = _newton3(a, b, c, x, y, z, f, start)
+        if q == 0:
+            x0, y0, z0, mu0 = x, y, z, mu
+        ok = _admissible_full(a + mu, b + mu, c + mu, x, y, z, s0, s1, s2, tol)
+        mus[q] = mu
+        oks[q] = ok
+        top = max(top, mu)
+        if ok and mu > best:
+            best = mu
+            _inverse_into(a + mu, b + mu, c + mu, x, y, z, best_A)
+            best_H[0, 0], best_H[1, 1], best_H[2, 2] = a, b, c
+            best_H[0, 1] = best_H[1, 0] = x
+            best_H[0, 2] = best_H[2, 0] = y
+            best_H[1, 2] = best_H[2, 1] = z
+            sig0, sig1, sig2 = s0, s1, s2
+    constrained = False
+    if top > best:
+        # weak-duality bound of each inadmissible combination that promises more
+        suspect = False
+        for q in range(8):
+            if oks[q] or not (mus[q] > best + 1e-14 * (1.0 + abs(mus[q]))):
+                continue
+            s0, s1, s2 = combos[q, 0], combos[q, 1], combos[q, 2]
+            x = cp[0] if s0 > 0 else cm[0]
+            y = cp[1] if s1 > 0 else cm[1]
+            z = cp[2] if s2 > 0 else cm[2]
+            xn = 0.0 if s0 * x > 0 else x
+            yn = 0.0 if s1 * y > 0 else y
+            zn = 0.0 if s2 * z > 0 else z
+            start = mus[q] + np.sqrt(2.0 * ((x - xn) ** 2 + (y - yn) ** 2 + (z - zn) ** 2))
+            bound = _newton3(a, b, c, xn, yn, zn, f, start)
+            if bound > best + 1e-14 * (1.0 + abs(bound)):
+                suspect = True
+                break
+        if suspect:
+            for q in range(faces.shape[0]):
+                s0, s1, s2 = faces[q, 0], faces[q, 1], faces[q, 2]
+                x = cp[0] if s0 > 0 else (cm[0] if s0 < 0 else 0.0)
+                y = cp[1] if s1 > 0 else (cm[1] if s1 < 0 else 0.0)
+                z = cp[2] if s2 > 0 else (cm[2] if s2 < 0 else 0.0)
+                nz = (s0 == 0) + (s1 == 0) + (s2 == 0)
+                if nz == 1:
+                    H[0, 0], H[1, 1], H[2, 2] = a, b, c
+                    H[0, 1] = H[1, 0] = x
+                    H[0, 2] = H[2, 0] = y
+                    H[1, 2] = H[2, 1] = z
+                    k, l = (0, 1) if s0 == 0 else ((0, 2) if s1 == 0 else (1, 2))
+                    mu = _path_face(H, k, l, f, A)
+                else:
+                    mu = _newton3(a, b, c, x, y, z, f, _gershgorin_start(a, b, c, x, y, z, f13))
+                    _inverse_into(a + mu, b + mu, c + mu, x, y, z, A)
+                if mu > best and _admissible(A, s0, s1, s2, tol):
+                    best = mu
+                    best_A[:, :] = A
+                    best_H[0, 0], best_H[1, 1], best_H[2, 2] = a, b, c
+                    best_H[0, 1] = best_H[1, 0] = x
+                    best_H[0, 2] = best_H[2, 0] = y
+                    best_H[1, 2] = best_H[2, 1] = z
+                    sig0, sig1, sig2 = s0, s1, s2
+                    constrained = True
+    # the stencil used must match the control: tiny wrong-signed entries become zero
+    if sig0 * best_A[0, 1] < 0:
+        best_A[0, 1] = best_A[1, 0] = 0.0
+    if sig1 * best_A[0, 2] < 0:
+        best_A[0, 2] = best_A[2, 0] = 0.0
+    if sig2 * best_A[1, 2] < 0:
+        best_A[1, 2] = best_A[2, 1] = 0.0
+    return best, constrained
+
+
+@njit(cache=True, parallel=True)
+def optimal_controls_3d(diag, cp, cm, f, sign_tol, combos, faces):
+    """Value, controls, Hessian and face flag per vertex (inputs flattened to ``(n, 3)``, ``(n,)``)."""
+    n = f.shape[0]
+    value = np.empty(n)
+    controls = np.zeros((n, 3, 3))
+    hess = np.zeros((n, 3, 3))
+    constrained = np.zeros(n, dtype=np.bool_)
+    chunk = 4096
+    for blk in prange((n + chunk - 1) // chunk):
+        # scratch space once per chunk, not per vertex
+        A = np.empty((3, 3))
+        H = np.empty((3, 3))
+        mus = np.empty(8)
+        oks = np.empty(8, dtype=np.bool_)
+        for i in range(blk * chunk, min(n, (blk + 1) * chunk)):
+            value[i], constrained[i] = _vertex(diag[i], cp[i], cm[i], f[i], sign_tol, combos, faces, A, H,
+                                               controls[i], hess[i], mus, oks)
+    return value, controls, hess, constrained
+
+
+@njit(cache=True)
+def build_pattern(N, d, offs):
+    """One-pass CSR pattern of the reflected stencil (same output as the NumPy builder).
+
+    Returns ``indptr, indices, gather, extra_slot, extra_src, diagonal``; see
+    :class:`mkgrid.stencils.StencilPattern`.
+    """
+    n_off = offs.shape[0]
+    nv = (N + 1) ** d
+    strides = np.empty(d, dtype=np.int64)
+    for k in range(d):
+        strides[k] = (N + 1) ** (d - 1 - k)
+    indptr = np.zeros(nv + 1, dtype=np.int64)
+    indices = np.empty(nv * n_off, dtype=np.int64)
+    gather = np.empty(nv * n_off, dtype=np.int64)
+    extra_slot = np.empty(nv * n_off, dtype=np.int64)
+    extra_src = np.empty(nv * n_off, dtype=np.int64)
+    diagonal = np.empty(nv, dtype=np.int64)
+    cols = np.empty(n_off, dtype=np.int64)
+    order = np.empty(n_off, dtype=np.int64)
+    coord = np.empty(d, dtype=np.int64)
+    nnz = 0
+    nextra = 0
+    for row in range(nv):
+        rem = row
+        for k in range(d):
+            coord[k] = rem // strides[k]
+            rem -= coord[k] * strides[k]
+        for j in range(n_off):
+            c = 0
+            for k in range(d):
+                t = coord[k] + offs[j, k]
+                if t < 0:
+                    t = -t
+                elif t > N:
+                    t = 2 * N - t
+                c += t * strides[k]
+            cols[j] = c
+            order[j] = j
+        # insertion sort of the offsets by column, stable
+        for a in range(1, n_off):
+            key = order[a]
+            b = a - 1
+            while b >= 0 and cols[order[b]] > cols[key]:
+                order[b + 1] = order[b]
+                b -= 1
+            order[b + 1] = key
+        last = -1
+        for a in range(n_off):
+            j = order[a]
+            if cols[j] != last:
+                indices[nnz] = cols[j]
+                gather[nnz] = j * nv + row
+                if j == 0:
+                    diagonal[row] = nnz
+                nnz += 1
+                last = cols[j]
+            else:
+                extra_slot[nextra] = nnz - 1
+                extra_src[nextra] = j * nv + row
+                if j == 0:
+                    diagonal[row] = nnz - 1
+                nextra += 1
+        indptr[row + 1] = nnz
+    return (indptr, indices[:nnz].copy(), gather[:nnz].copy(), extra_slot[:nextra].copy(),
+            extra_src[:nextra].copy(), diagonal)

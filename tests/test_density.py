@@ -1,0 +1,139 @@
+"""Densities: mass quadrature against closed forms, normalisation, validation."""
+
+import math
+
+import numpy as np
+import pytest
+
+import mkgrid
+from mkgrid.density import Density, as_density, gauss_legendre_mass
+from mkgrid.errors import InputError, MassQuadratureWarning
+from mkgrid.examples import exact_map, example
+from mkgrid.grid import Grid
+
+ERF5 = math.erf(math.sqrt(5.0))
+
+
+def test_mass_example_1_closed_form():
+    exact = 0.05 * math.pi * ERF5**2 + 0.1
+    r = Density(example(1).density.function, 2).mass()
+    assert r.converged
+    assert r.mass == pytest.approx(exact, rel=1e-10)
+
+
+def test_mass_example_4_closed_form():
+    exact = (0.05 * math.pi) ** 1.5 * ERF5**3 + 0.1
+    r = Density(example(4).density.function, 3).mass()
+    assert r.converged
+    assert r.mass == pytest.approx(exact, rel=1e-10)
+
+
+def test_quadrature_exact_on_polynomials_and_kinks():
+    r = gauss_legendre_mass(lambda x, y: x**3 * y**5 + 1.0, 2)
+    assert r.mass == pytest.approx(1 + 1 / 24, rel=1e-14)
+    r = gauss_legendre_mass(lambda x, y, z: x * y**2 * z**3, 3)
+    assert r.mass == pytest.approx(1 / 24, rel=1e-13)
+    # |x - 0.3| + 1 integrates to 0.29 + 1: exact once a panel edge sits on the kink
+    r = gauss_legendre_mass(lambda x, y: np.abs(x - 0.3) + 1 + 0 * y, 2, breakpoints=[(0.3,), ()])
+    assert r.mass == pytest.approx(1.29, rel=1e-13)
+
+
+def test_exact_map_density_has_unit_mass():
+    em = exact_map(2)
+    r = gauss_legendre_mass(em.density.evaluate, 2, rtol=1e-10)
+    assert r.converged
+    assert r.mass == pytest.approx(1.0, abs=1e-8)
+    # the Newton inverse really inverts the map, and rho'(grad u(x)) det D^2u(x) = 1
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0, 1, size=(200, 2))
+    y = em.gradient(x)
+    assert np.allclose(em.inverse(y), x, atol=1e-12)
+    assert np.allclose(em.density(y) * np.linalg.det(em.hessian(x)), 1.0, rtol=1e-10)
+    # the map sends the square onto itself: normal components fixed on the faces
+    t = np.linspace(0, 1, 11)
+    for k in range(2):
+        for side in (0.0, 1.0):
+            pts = np.stack([t, t], axis=-1)
+            pts[:, k] = side
+            assert np.allclose(em.gradient(pts)[:, k], side, atol=1e-15)
+
+
+def test_exact_map_derivatives_consistent():
+    # gradient and Hessian against central differences of the potential / gradient
+    rng = np.random.default_rng(1)
+    for dim in (2, 3):
+        em = exact_map(dim)
+        x = rng.uniform(0.1, 0.9, size=(20, dim))
+        eps = 1e-6
+        for k in range(dim):
+            e = np.zeros(dim)
+            e[k] = eps
+            g = (em.potential(x + e) - em.potential(x - e)) / (2 * eps)
+            assert np.allclose(g, em.gradient(x)[:, k], atol=1e-7)
+            Hk = (em.gradient(x + e) - em.gradient(x - e)) / (2 * eps)
+            assert np.allclose(Hk, em.hessian(x)[:, :, k], atol=1e-6)
+
+
+def test_normalized_has_unit_mass():
+    dens = Density(lambda x, y: 2 + np.sin(3 * x) * y, 2, name="test")
+    unit = dens.normalized()
+    exact = 2 + (1 - math.cos(3)) / 3 * 0.5
+    assert unit.scale == pytest.approx(1 / exact, rel=1e-12)
+    assert unit.raw_mass.mass == pytest.approx(exact, rel=1e-12)
+    assert unit.mass().mass == 1.0
+    r = gauss_legendre_mass(unit.evaluate, 2)
+    assert r.mass == pytest.approx(1.0, rel=1e-12)
+    # normalising twice changes nothing
+    assert unit.normalized().scale == pytest.approx(unit.scale, rel=1e-12)
+
+
+def test_unconverged_quadrature_warns():
+    dens = Density(lambda x, y: np.where(x < 1 / 3, 1.0, 2.0) + 0 * y, 2, name="step")
+    with pytest.warns(MassQuadratureWarning, match="step"):
+        r = dens.mass()
+    assert not r.converged
+    assert r.mass == pytest.approx(5 / 3, rel=1e-3)
+
+
+def test_nonpositive_density_named_at_location():
+    dens = Density(lambda x, y: np.where((np.abs(x - 0.25) < 1e-12) & (np.abs(y - 0.75) < 1e-12), -1.0, 1.0),
+                   2, name="dip")
+    with pytest.raises(InputError, match=r"'dip' is not positive at x=0\.25, y=0\.75"):
+        dens.validate_on(Grid(4).points, " (a grid vertex)")
+    with pytest.raises(InputError, match="grid vertex"):
+        dens.validate_on(Grid(4).points, " (a grid vertex)")
+
+
+def test_nonfinite_density_named():
+    dens = Density(lambda x, y, z: np.where(z > 0.5, np.inf, 1.0) + 0 * x * y, 3, name="blowup")
+    with pytest.raises(InputError, match=r"not finite at x=[0-9.e-]+, y=[0-9.e-]+, z=0\.5[0-9]*.*quadrature node"):
+        dens.mass()
+    dens = Density(lambda x, y: np.sqrt(x - 0.5) + 1, 2, name="nan")
+    with pytest.raises(InputError, match="'nan' is not finite at x=0"):
+        dens.validate_on(Grid(4).points)
+
+
+def test_negative_density_refused_by_solve():
+    with pytest.raises(InputError, match=r"not positive at x=.*y=.*square"):
+        mkgrid.solve("x - 0.5", n=8)
+    with pytest.raises(InputError, match="not positive"):
+        mkgrid.solve(lambda x, y: np.where(x == 1.0, 0.0, 1.0 + 0 * y), n=8)
+
+
+def test_as_density_errors_and_conversions():
+    with pytest.raises(InputError, match="example 4 is 3-D but dim=2"):
+        as_density(4, 2)
+    with pytest.raises(InputError, match="unknown example 9"):
+        as_density(9, 2)
+    with pytest.raises(InputError, match="density must be"):
+        as_density(3.5, 2)
+    with pytest.raises(InputError, match="density must be callable"):
+        Density(5, 2)
+    with pytest.raises(InputError, match="dim must be 2 or 3"):
+        Density(lambda x: x, 1)
+    d = as_density("1 + x*y", 2)
+    assert d(np.array([[0.5, 0.5]]))[0] == pytest.approx(1.25)
+    d3 = as_density(lambda x, y, z: x + y + z + 1, 3)
+    assert d3(np.array([0.1, 0.2, 0.3])) == pytest.approx(1.6)
+    with pytest.raises(InputError, match="3-D but dim=2"):
+        as_density(d3, 2)
