@@ -74,15 +74,19 @@ def _admissible_full(a, b, c, x, y, z, s0, s1, s2, tol):
 
 
 @njit(cache=True)
-def _path_face(H, k, l, f, A):
-    """Face with pair (k, l) zero and the two others free; fills A, returns mu."""
+def _path_face(H, k, l, f, A, upper):
+    """Face with pair (k, l) zero and the two others free; fills A, returns mu.
+
+    ``upper`` is any value at least the face's maximum (a restricted maximum
+    is at most the unconstrained one), used as a start when it is the closer.
+    """
     m = 3 - k - l
     Hkk, Hll, Hmm, Hkm, Hlm = H[k, k], H[l, l], H[m, m], H[k, m], H[l, m]
     lo_k = 0.5 * (Hkk + Hmm) - np.hypot(0.5 * (Hkk - Hmm), Hkm)
     lo_l = 0.5 * (Hll + Hmm) - np.hypot(0.5 * (Hll - Hmm), Hlm)
     lo = max(-lo_k, -lo_l)
     bb = Hmm + lo
-    mu = lo + max((2.0 * f * max(bb, 0.0)) ** 0.25, (2.0 * f) ** (1.0 / 3.0))
+    mu = min(upper, lo + max((2.0 * f * max(bb, 0.0)) ** 0.25, (2.0 * f) ** (1.0 / 3.0)))
     for _ in range(60):
         dk = (Hkk + mu) * (Hmm + mu) - Hkm * Hkm
         dl = (Hll + mu) * (Hmm + mu) - Hlm * Hlm
@@ -112,10 +116,73 @@ def _admissible(A, s0, s1, s2, tol):
 
 
 @njit(cache=True)
+def _certified(a, b, c, cp, cm, f, f13, tol, best_A, best_H):
+    r"""Shortcut with a certificate; returns the value, or NaN when it does not apply.
+
+    With :math:`\bar H` the mean of the two cross stencils and
+    :math:`\Delta_{kl} = D^+_{kl} - D^-_{kl}`, every combination satisfies
+    :math:`H^\tau = \bar H + \tfrac12\tau\Delta`, so for :math:`A` admissible
+    for :math:`\sigma'`, :math:`\Phi(A, H^{\sigma'}) = \Phi(A,\bar H) -
+    \sum|\alpha_{kl}|\Delta_{kl} \le \Phi(A, H^\tau)` whenever :math:`\tau`
+    agrees with :math:`\sigma'` on the pairs with :math:`\Delta_{kl} < 0` (on
+    the others :math:`-|\alpha|\Delta \le \pm\alpha\Delta`).  Hence the
+    discrete maximum is at most :math:`\max_\tau \mu_\tau` over the
+    combinations :math:`\tau` that flip a reference :math:`\sigma` on subsets of
+    those pairs -- for any :math:`\sigma`.  If the best of them is admissible,
+    it is the maximum.  :math:`\sigma` is predicted from the signs of the
+    optimal control of :math:`\bar H`.
+    """
+    xm, ym, zm = 0.5 * (cp[0] + cm[0]), 0.5 * (cp[1] + cm[1]), 0.5 * (cp[2] + cm[2])
+    mum = _newton3(a, b, c, xm, ym, zm, f, _gershgorin_start(a, b, c, xm, ym, zm, f13))
+    r0 = 1 if ym * zm - xm * (c + mum) >= 0 else -1
+    r1 = 1 if xm * zm - ym * (b + mum) >= 0 else -1
+    r2 = 1 if xm * ym - (a + mum) * zm >= 0 else -1
+    n0, n1, n2 = cp[0] < cm[0], cp[1] < cm[1], cp[2] < cm[2]
+    top = -np.inf
+    t0 = t1 = t2 = 0
+    tmu = 0.0
+    for mask in range(8):
+        f0, f1, f2 = (mask & 1) != 0, (mask & 2) != 0, (mask & 4) != 0
+        if (f0 and not n0) or (f1 and not n1) or (f2 and not n2):
+            continue
+        s0 = -r0 if f0 else r0
+        s1 = -r1 if f1 else r1
+        s2 = -r2 if f2 else r2
+        x = cp[0] if s0 > 0 else cm[0]
+        y = cp[1] if s1 > 0 else cm[1]
+        z = cp[2] if s2 > 0 else cm[2]
+        # 1-Lipschitz: mu(H) <= mu(Hbar) + ||H - Hbar||_F, a start right of the root
+        start = mum + np.sqrt(2.0 * ((x - xm) ** 2 + (y - ym) ** 2 + (z - zm) ** 2))
+        mu = _newton3(a, b, c, x, y, z, f, start)
+        if mu > top:
+            top, t0, t1, t2, tmu = mu, s0, s1, s2, mu
+    x = cp[0] if t0 > 0 else cm[0]
+    y = cp[1] if t1 > 0 else cm[1]
+    z = cp[2] if t2 > 0 else cm[2]
+    if not _admissible_full(a + tmu, b + tmu, c + tmu, x, y, z, t0, t1, t2, tol):
+        return np.nan
+    _inverse_into(a + tmu, b + tmu, c + tmu, x, y, z, best_A)
+    best_H[0, 0], best_H[1, 1], best_H[2, 2] = a, b, c
+    best_H[0, 1] = best_H[1, 0] = x
+    best_H[0, 2] = best_H[2, 0] = y
+    best_H[1, 2] = best_H[2, 1] = z
+    if t0 * best_A[0, 1] < 0:
+        best_A[0, 1] = best_A[1, 0] = 0.0
+    if t1 * best_A[0, 2] < 0:
+        best_A[0, 2] = best_A[2, 0] = 0.0
+    if t2 * best_A[1, 2] < 0:
+        best_A[1, 2] = best_A[2, 1] = 0.0
+    return top
+
+
+@njit(cache=True)
 def _vertex(d, cp, cm, f, tol, combos, faces, A, H, best_A, best_H, mus, oks):
     """Exact discrete maximum at one vertex; returns (value, constrained)."""
     a, b, c = 1.0 + d[0], 1.0 + d[1], 1.0 + d[2]
     f13 = f ** (1.0 / 3.0)
+    quick = _certified(a, b, c, cp, cm, f, f13, tol, best_A, best_H)
+    if quick == quick:
+        return quick, False
     best = -np.inf
     top = -np.inf
     sig0 = sig1 = sig2 = 0
@@ -171,15 +238,18 @@ def _vertex(d, cp, cm, f, tol, combos, faces, A, H, best_A, best_H, mus, oks):
                 y = cp[1] if s1 > 0 else (cm[1] if s1 < 0 else 0.0)
                 z = cp[2] if s2 > 0 else (cm[2] if s2 < 0 else 0.0)
                 nz = (s0 == 0) + (s1 == 0) + (s2 == 0)
+                # the full combination with the same free signs bounds this face
+                qf = (4 if s0 < 0 else 0) + (2 if s1 < 0 else 0) + (1 if s2 < 0 else 0)
+                upper = mus[qf]
                 if nz == 1:
                     H[0, 0], H[1, 1], H[2, 2] = a, b, c
                     H[0, 1] = H[1, 0] = x
                     H[0, 2] = H[2, 0] = y
                     H[1, 2] = H[2, 1] = z
                     k, l = (0, 1) if s0 == 0 else ((0, 2) if s1 == 0 else (1, 2))
-                    mu = _path_face(H, k, l, f, A)
+                    mu = _path_face(H, k, l, f, A, upper)
                 else:
-                    mu = _newton3(a, b, c, x, y, z, f, _gershgorin_start(a, b, c, x, y, z, f13))
+                    mu = _newton3(a, b, c, x, y, z, f, min(upper, _gershgorin_start(a, b, c, x, y, z, f13)))
                     _inverse_into(a + mu, b + mu, c + mu, x, y, z, A)
                 if mu > best and _admissible(A, s0, s1, s2, tol):
                     best = mu
@@ -287,3 +357,43 @@ def build_pattern(N, d, offs):
         indptr[row + 1] = nnz
     return (indptr, indices[:nnz].copy(), gather[:nnz].copy(), extra_slot[:nextra].copy(),
             extra_src[:nextra].copy(), diagonal)
+
+
+@njit(cache=True, parallel=True)
+def optimal_controls_2d(diag, cp, cm, f, sign_tol):
+    """2-D exact discrete maximum (closed forms), same output as the NumPy reference.
+
+    An admissible stencil's unconstrained optimum dominates the diagonal face
+    (which is admissible for both), so the face is used only where neither is.
+    """
+    n = f.shape[0]
+    value = np.empty(n)
+    controls = np.zeros((n, 2, 2))
+    hess = np.zeros((n, 2, 2))
+    constrained = np.zeros(n, dtype=np.bool_)
+    for i in prange(n):
+        a, c = 1.0 + diag[i, 0], 1.0 + diag[i, 1]
+        best = -np.inf
+        bb = 0.0
+        sg = 0
+        for s in (1, -1):
+            b = cp[i, 0] if s > 0 else cm[i, 0]
+            mu = -0.5 * (a + c) + np.sqrt((0.5 * (a - c)) ** 2 + b * b + f[i])
+            t = a + c + 2.0 * mu
+            if s * (-b) >= -sign_tol * t and mu > best:
+                best, bb, sg = mu, b, s
+        if sg == 0:
+            bb = 0.0
+            best = -0.5 * (a + c) + np.sqrt((0.5 * (a - c)) ** 2 + f[i])
+            constrained[i] = True
+        t = a + c + 2.0 * best
+        a12 = -bb / t
+        if sg * a12 < 0:
+            a12 = 0.0
+        controls[i, 0, 0] = (c + best) / t
+        controls[i, 1, 1] = (a + best) / t
+        controls[i, 0, 1] = controls[i, 1, 0] = a12
+        hess[i, 0, 0], hess[i, 1, 1] = a, c
+        hess[i, 0, 1] = hess[i, 1, 0] = bb
+        value[i] = best
+    return value, controls, hess, constrained

@@ -302,9 +302,9 @@ def optimal_controls(diag, cross_plus, cross_minus, f, *, sign_tol: float = 1e-1
         above ``-sign_tol`` counts as admissible and the offending entry is
         set to zero, so the stencil used always matches the control.
     backend : {"auto", "numpy", "numba"}
-        In 3-D, ``"numba"`` runs the compiled per-vertex kernel of
-        :mod:`mkgrid._kernels` (same algorithm; tested against this NumPy
-        reference); ``"auto"`` uses it when numba is installed.
+        ``"numba"`` runs the compiled per-vertex kernels of
+        :mod:`mkgrid._kernels` (same maximum; tested against this NumPy
+        reference); ``"auto"`` uses them when numba is installed.
 
     Returns
     -------
@@ -314,7 +314,7 @@ def optimal_controls(diag, cross_plus, cross_minus, f, *, sign_tol: float = 1e-1
 
     if backend not in ("auto", "numpy", "numba"):
         raise ValueError(f"backend must be 'auto', 'numpy' or 'numba', got {backend!r}")
-    if diag.shape[-1] == 3 and backend != "numpy" and (backend == "numba" or available("numba")):
+    if backend == "numba" or (backend == "auto" and available("numba")):
         return _optimal_controls_numba(diag, cross_plus, cross_minus, f, sign_tol)
 
     f = np.asarray(f, dtype=float)
@@ -406,18 +406,21 @@ def optimal_controls(diag, cross_plus, cross_minus, f, *, sign_tol: float = 1e-1
 
 def _optimal_controls_numba(diag, cross_plus, cross_minus, f, sign_tol):
     require("numba")
-    from ._kernels import optimal_controls_3d
+    from . import _kernels
 
     shape = np.shape(f)
-    combos = np.array(list(product((1, -1), repeat=3)), dtype=np.int64)
-    faces = np.array([sg for sg in product((1, -1, 0), repeat=3) if 0 in sg], dtype=np.int64)
-    value, A, H, constrained = optimal_controls_3d(
-        np.ascontiguousarray(diag.reshape(-1, 3)), np.ascontiguousarray(cross_plus.reshape(-1, 3)),
-        np.ascontiguousarray(cross_minus.reshape(-1, 3)), np.ascontiguousarray(np.reshape(f, -1), dtype=float),
-        float(sign_tol), combos, faces)
-    A = A.reshape(shape + (3, 3))
-    source = 3.0 * np.cbrt(np.maximum(_det(A) * f, 0.0))
-    return ControlField(value.reshape(shape), A, H.reshape(shape + (3, 3)), source, constrained.reshape(shape))
+    d = diag.shape[-1]
+    args = [np.ascontiguousarray(x.reshape(-1, x.shape[-1])) for x in (diag, cross_plus, cross_minus)]
+    args.append(np.ascontiguousarray(np.reshape(f, -1), dtype=float))
+    if d == 2:
+        value, A, H, constrained = _kernels.optimal_controls_2d(*args, float(sign_tol))
+    else:
+        combos = np.array(list(product((1, -1), repeat=3)), dtype=np.int64)
+        faces = np.array([sg for sg in product((1, -1, 0), repeat=3) if 0 in sg], dtype=np.int64)
+        value, A, H, constrained = _kernels.optimal_controls_3d(*args, float(sign_tol), combos, faces)
+    A = A.reshape(shape + (d, d))
+    source = d * np.maximum(_det(A) * f, 0.0) ** (1.0 / d)
+    return ControlField(value.reshape(shape), A, H.reshape(shape + (d, d)), source, constrained.reshape(shape))
 
 
 def _face_patterns(P):

@@ -204,11 +204,14 @@ LINEAR_SOLVERS = ("auto", "direct", "multigrid")
 def make_linear_solver(name: str, n: int, dim: int) -> LinearSolver:
     """Backend by name: ``"direct"``, ``"multigrid"`` or ``"auto"``.
 
-    ``"auto"`` takes the direct solver for 2-D grids up to 100 cells per side
-    and multigrid otherwise (measured in ``BENCHMARKS.md``).
+    ``"auto"`` takes multigrid where the geometric hierarchy exists (``n``
+    even with ``n/2 >= 4``; measured faster than LU from 80^2 up, see
+    ``BENCHMARKS.md``), otherwise LU in 2-D and multigrid with PyAMG's
+    classical AMG hierarchy in 3-D.
     """
     if name == "auto":
-        name = "direct" if (dim == 2 and n <= 100) else "multigrid"
+        geometric = n % 2 == 0 and n // 2 >= 4
+        name = "multigrid" if (geometric or dim == 3) else "direct"
     if name == "direct":
         return DirectSolver()
     if name == "multigrid":

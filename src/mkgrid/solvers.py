@@ -27,7 +27,9 @@ Methods
     :math:`\delta v_p = 0` at one vertex :math:`p`, using two solves with the
     non-singular M-matrix :math:`\hat K = K + s\,e_pe_p^T`:
     :math:`\delta v = y_1 + \delta\kappa\,y_2`, :math:`\hat K y_1 = \kappa-\mu`,
-    :math:`\hat K y_2 = \mathbf 1`, :math:`\delta\kappa = -y_{1,p}/y_{2,p}`.
+    :math:`\hat K y_2 = \mathbf 1`, :math:`\delta\kappa = -y_{1,p}/y_{2,p}`
+    (direct solver); with multigrid, one solve with the shifted
+    :math:`K + \varepsilon I` instead (see :func:`_null_space_step`).
     :math:`K = L_A - \beta\cdot\nabla_h` linearises also the lagged
     :math:`f = \rho/\rho'(\nabla u)`: by the envelope theorem
     :math:`\partial\mu/\partial H = -A` and
@@ -401,8 +403,6 @@ def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, back
     st = problem.evaluate(v0)
     kappa = float(np.mean(st.value))
     history = []
-    ones = np.ones(grid.size)
-    p = problem.pin
     fevals = 0
     y2 = None
     for it in range(opts.maxiter + 1):
@@ -417,21 +417,11 @@ def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, back
                             it, fevals, history)
         if it == opts.maxiter:
             break
-        K = problem.matrix(st, drift=opts.linearize_density)
-        K.data[problem.pattern.diagonal[p]] += K.data[problem.pattern.diagonal[p]]
-        t = time.perf_counter()
-        solve = backend.setup(K)
-        problem.timer.setup += time.perf_counter() - t
         # Eisenstat-Walker-type forcing: loose far from the solution, never
         # tighter than what the stopping test needs
         rtol = min(1e-2, max(res_max**2, 0.1 * opts.tol / res_max, 1e-10))
-        t = time.perf_counter()
-        y1 = solve(-r.ravel(), rtol=rtol)
-        # K changes little between iterations: the last y2 is a good start
-        y2 = solve(ones, x0=y2, rtol=rtol)
-        problem.timer.solve += time.perf_counter() - t
-        dk = -y1[p] / y2[p]
-        dv = (y1 + dk * y2).reshape(grid.shape)
+        dv, dk, y2 = _null_space_step(problem, st, opts, backend, -r.ravel(), rtol, y2)
+        dv = dv.reshape(grid.shape)
         step, phi0 = 1.0, rec.residual
         while True:
             trial = problem.evaluate(st.v + step * dv)
@@ -451,6 +441,47 @@ def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, back
     return _Outcome(st, kappa, False, "max_iterations",
                     f"no convergence in maxiter = {opts.maxiter} iterations: max |mu - kappa| = {res_max:.2e} "
                     f"> tol = {opts.tol:.1e}", opts.maxiter, fevals, history)
+
+
+#: shift of the multigrid variant of the null-space step (operator scale: the
+#: smallest non-zero eigenvalue of L_A is about pi^2/d ~ 3)
+NULL_SPACE_SHIFT = 1e-3
+
+
+def _null_space_step(problem: Problem, st: State, opts, backend, rhs, rtol, y2):
+    r"""Solve :math:`K\,\delta v - \delta\kappa\,\mathbf 1 = \kappa - \mu` for :math:`(\delta v, \delta\kappa)`.
+
+    Direct backend: exactly, by pinning (two solves with one factorisation).
+    Multigrid backend: with the shifted :math:`K_\varepsilon = K + \varepsilon I`,
+    whose near-null vector is exactly :math:`\mathbf 1` (represented on every
+    grid level, unlike the pinned matrix's, so the V-cycle keeps its speed):
+    :math:`K_\varepsilon y = \kappa - \mu`, :math:`\delta v = y - \bar y\mathbf 1`,
+    :math:`\delta\kappa = -\varepsilon\bar y`, which satisfies the equation up to
+    :math:`\varepsilon(y - \bar y\mathbf 1)`, a relative error of about
+    :math:`\varepsilon/\lambda_1 \approx 3\cdot10^{-4}` (an inexact Newton step).
+    """
+    p = problem.pin
+    if backend.name == "direct":
+        K = problem.matrix(st, drift=opts.linearize_density)
+        K.data[problem.pattern.diagonal[p]] *= 2.0
+        t = time.perf_counter()
+        solve = backend.setup(K)
+        problem.timer.setup += time.perf_counter() - t
+        t = time.perf_counter()
+        y1 = solve(rhs, rtol=rtol)
+        y2 = solve(np.ones_like(rhs), x0=y2, rtol=rtol)
+        problem.timer.solve += time.perf_counter() - t
+        dk = -y1[p] / y2[p]
+        return y1 + dk * y2, dk, y2
+    K = problem.matrix(st, drift=opts.linearize_density, shift=NULL_SPACE_SHIFT)
+    t = time.perf_counter()
+    solve = backend.setup(K)
+    problem.timer.setup += time.perf_counter() - t
+    t = time.perf_counter()
+    y = solve(rhs, rtol=rtol)
+    problem.timer.solve += time.perf_counter() - t
+    mean = float(np.mean(y))
+    return y - mean, -NULL_SPACE_SHIFT * mean, None
 
 
 def thesis_algorithm(problem: Problem, opts: ThesisOptions, v0: np.ndarray, backend) -> _Outcome:

@@ -185,37 +185,41 @@ def operator_coefficients(controls: np.ndarray, h: float, drift: np.ndarray | No
     storage = np.zeros((1 + 2 * d + 4 * P,) + controls.shape[:-2])
     coef = np.moveaxis(storage, 0, -1)
     inv_h2 = 1.0 / h**2
-    absum = np.zeros(controls.shape[:-2] + (d,))
+    # contiguous copies of the entries: the (..., d, d) layout is strided
+    entry = {(k, l): np.ascontiguousarray(controls[..., k, l]) for k in range(d) for l in range(k, d)}
+    absum = [np.zeros(controls.shape[:-2]) for _ in range(d)]
     p = 0
     for k in range(d):
         for l in range(k + 1, d):
-            a = controls[..., k, l]
+            a = entry[k, l]
             ap, am = np.maximum(a, 0.0), np.maximum(-a, 0.0)
-            coef[..., _pair_slot(d, p, 0)] = coef[..., _pair_slot(d, p, 1)] = -ap * inv_h2
-            coef[..., _pair_slot(d, p, 2)] = coef[..., _pair_slot(d, p, 3)] = -am * inv_h2
-            absum[..., k] += ap + am
-            absum[..., l] += ap + am
+            storage[_pair_slot(d, p, 0)] = storage[_pair_slot(d, p, 1)] = -ap * inv_h2
+            storage[_pair_slot(d, p, 2)] = storage[_pair_slot(d, p, 3)] = -am * inv_h2
+            mag = ap + am
+            absum[k] += mag
+            absum[l] += mag
             p += 1
-    centre = 0.0
+    centre = np.zeros(controls.shape[:-2])
     for k in range(d):
-        axis = (-controls[..., k, k] + absum[..., k]) * inv_h2
-        coef[..., _axis_slot(k, +1)] = axis
-        coef[..., _axis_slot(k, -1)] = axis
-        centre = centre + 2 * controls[..., k, k] - absum[..., k]
-    coef[..., 0] = centre * inv_h2
+        axis = (absum[k] - entry[k, k]) * inv_h2
+        storage[_axis_slot(k, +1)] = axis
+        storage[_axis_slot(k, -1)] = axis
+        centre += 2 * entry[k, k] - absum[k]
+    storage[0] = centre * inv_h2
     if drift is not None:
+        if scheme not in ("upwind", "hybrid"):
+            raise ValueError(f"scheme must be 'upwind' or 'hybrid', got {scheme!r}")
         for k in range(d):
-            c = drift[..., k]
-            plus, minus = coef[..., _axis_slot(k, +1)], coef[..., _axis_slot(k, -1)]
-            central = np.zeros(c.shape, dtype=bool)
+            c = np.ascontiguousarray(drift[..., k])
+            plus, minus = storage[_axis_slot(k, +1)], storage[_axis_slot(k, -1)]
+            half = np.abs(c) / (2 * h)
             if scheme == "hybrid":
-                central = (plus + np.abs(c) / (2 * h) <= 0) & (minus + np.abs(c) / (2 * h) <= 0)
-            elif scheme != "upwind":
-                raise ValueError(f"scheme must be 'upwind' or 'hybrid', got {scheme!r}")
-            up_p, up_m = np.minimum(c, 0.0) / h, -np.maximum(c, 0.0) / h
-            coef[..., 0] += np.where(central, 0.0, np.abs(c) / h)
-            coef[..., _axis_slot(k, +1)] = plus + np.where(central, c / (2 * h), up_p)
-            coef[..., _axis_slot(k, -1)] = minus + np.where(central, -c / (2 * h), up_m)
+                central = (plus + half <= 0) & (minus + half <= 0)
+            else:
+                central = np.zeros(c.shape, dtype=bool)
+            storage[0] += np.where(central, 0.0, 2 * half)
+            plus += np.where(central, c / (2 * h), np.minimum(c, 0.0) / h)
+            minus += np.where(central, -c / (2 * h), -np.maximum(c, 0.0) / h)
     return coef
 
 
