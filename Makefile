@@ -19,13 +19,13 @@ run: setup
 	$(BIN)/mkgrid solve --example 1 --n 80 --out $(OUT)
 
 lint: setup
-	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff check src tests benchmarks docs/scripts
 
 test: setup lint
 	$(BIN)/python -m pytest -q
 
 benchmark: setup
-	$(BIN)/python benchmarks/run.py --write BENCHMARKS.md
+	$(BIN)/python benchmarks/run.py --full --write BENCHMARKS.md
 
 clean:
 	rm -rf $(VENV) $(OUT) build src/*.egg-info

@@ -59,6 +59,7 @@ def cases(full: bool):
     if full:
         for n in (256, 512, 1024):
             yield 1, n, "newton"
+        yield 4, 128, "newton"
 
 
 def main(argv=None):
@@ -68,15 +69,24 @@ def main(argv=None):
     ap.add_argument("--write", type=Path, help="write the Markdown report here")
     ap.add_argument("--full", action="store_true", help="add 80^3 and large 2-D runs")
     ap.add_argument("--timeout", type=float, default=3600.0)
+    ap.add_argument("--json", type=Path, default=HERE / "results.json", help="all rows, for re-rendering")
+    ap.add_argument("--render-only", action="store_true", help="re-render from --json without running")
     args = ap.parse_args(argv)
-    rows = []
-    for k, n, method in cases(args.full):
-        r = run_case(k, n, method, args.timeout)
-        thesis = THESIS_TABLES.get(k, {}).get(n)
-        rows.append(dict(example=k, n=n, method=method, report=r, thesis=thesis))
-        print(f"example {k} n={n:5d} {method:7s} {r['wall_time_s']:9.3f} s  it={r['iterations']:3d} "
-              f"err={r['error']:.3e} conv={r['converged']}", flush=True)
-    text = render(rows, " ".join(["python", "benchmarks/run.py"] + (argv if argv is not None else sys.argv[1:])))
+    command = " ".join(["python", "benchmarks/run.py"] + (argv if argv is not None else sys.argv[1:]))
+    if args.render_only:
+        saved = json.loads(args.json.read_text())
+        rows, command, header = saved["rows"], saved["command"], saved["header"]
+    else:
+        rows = []
+        header = {"machine": machine(), "date": dt.date.today().isoformat()}
+        for k, n, method in cases(args.full):
+            r = run_case(k, n, method, args.timeout)
+            thesis = THESIS_TABLES.get(k, {}).get(n)
+            rows.append(dict(example=k, n=n, method=method, report=r, thesis=thesis))
+            print(f"example {k} n={n:5d} {method:7s} {r['wall_time_s']:9.3f} s  it={r['iterations']:3d} "
+                  f"err={r['error']:.3e} conv={r['converged']}", flush=True)
+        args.json.write_text(json.dumps({"command": command, "header": header, "rows": rows}, indent=1))
+    text = render(rows, command, header)
     plot_scaling(rows, HERE / "scaling.png")
     if args.write:
         args.write.write_text(text)
@@ -84,13 +94,13 @@ def main(argv=None):
         print(text)
 
 
-def render(rows, command) -> str:
+def render(rows, command, header) -> str:
     lines = [
         "# Benchmarks",
         "",
-        f"Command: `{command}`  ",
-        f"Machine: {machine()}  ",
-        f"Date: {dt.date.today().isoformat()}",
+        f"Command: `{command}` (`make benchmark` runs it with `--full`)  ",
+        f"Machine: {header['machine']}  ",
+        f"Date: {header['date']}",
         "",
         "Times are the solve's wall time (`wall_time_s` of `report.json`: the iteration, without start-up, "
         "mass quadrature, files and pictures). *Thesis s* is the Matlab time the thesis reports on its own "
@@ -98,16 +108,18 @@ def render(rows, command) -> str:
         "here is *thesis-method s / newton s*, both on this machine in this run. Peak memory is the "
         "resident-set peak of the process that ran the solve (including Python and library start-up).",
         "",
-        "| example | n | method | s | thesis s | it | fevals | Error | thesis Error | d^(1/n) | peak MiB | "
-        "controls s | assembly s | setup s | solve s | converged |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| example | n | method | s | thesis s | speed-up (indicative) | it | fevals | Error | thesis Error | "
+        "d^(1/n) | peak MiB | controls s | assembly s | setup s | solve s | converged |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         r, th = row["report"], row["thesis"]
         t = r["timings_s"]
+        speedup = f"{th[2] / r['wall_time_s']:.0f}×" if th else "—"
         lines.append(
             f"| {row['example']} | {row['n']} | {row['method']} | {r['wall_time_s']:.3f} | "
-            f"{th[2] if th else '—'} | {r['iterations']} | {r['function_evaluations']} | {r['error']:.3e} | "
+            f"{th[2] if th else '—'} | {speedup} | "
+            f"{r['iterations']} | {r['function_evaluations']} | {r['error']:.3e} | "
             f"{f'{th[0]:.3e}' if th else '—'} | {r['displacement']:.4f} | {r['peak_memory_mib']:.0f} | "
             f"{t['controls']:.3f} | {t['assembly']:.3f} | {t['setup']:.3f} | {t['solve']:.3f} | {r['converged']} |"
         )

@@ -7,19 +7,8 @@ import meshio
 import numpy as np
 import pytest
 
-import mkgrid
 from mkgrid.diagnostics import cell_centres
 from mkgrid.io import json_safe, load_npz, save_npz, save_report, save_vtk, vtk_order
-
-
-@pytest.fixture(scope="module")
-def result2():
-    return mkgrid.solve(1, n=12)
-
-
-@pytest.fixture(scope="module")
-def result3():
-    return mkgrid.solve(4, n=5)
 
 
 def _reject_nan(token):

@@ -16,16 +16,6 @@ from mkgrid.grid import Grid  # noqa: E402
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.fixture(scope="module")
-def result2():
-    return mkgrid.solve(1, n=10)
-
-
-@pytest.fixture(scope="module")
-def result3():
-    return mkgrid.solve(4, n=5)
-
-
 @pytest.fixture(autouse=True)
 def _close_figures():
     yield
@@ -67,9 +57,10 @@ def test_plot_grid(result2):
     assert plot.plot_grid(result2.vertices, ax=ax) is ax
     lc = [c for c in ax.collections if isinstance(c, LineCollection)][0]
     segs = lc.get_segments()
-    assert len(segs) == 2 * 11
+    m = result2.n + 1  # vertex lines per direction
+    assert len(segs) == 2 * m
     np.testing.assert_allclose(segs[3], result2.vertices[3, :, :])
-    np.testing.assert_allclose(segs[11 + 4], result2.vertices[:, 4, :])
+    np.testing.assert_allclose(segs[m + 4], result2.vertices[:, 4, :])
     assert ax.get_xlim() == (0.0, 1.0) and ax.get_ylim() == (0.0, 1.0)
     assert ax.get_aspect() == 1.0
     with pytest.raises(ValueError, match="shaped"):

@@ -27,6 +27,16 @@ def _det3(a, b, c, x, y, z):
     return a * (b * c - z * z) - x * (x * c - z * y) + y * (x * z - b * y)
 
 
+@njit(cache=True, inline="always")
+def _descend(mu, p, dp):
+    """One monotone Newton step from the right of the root; returns (mu, converged)."""
+    step = p / dp if dp > 0 else 0.0
+    if step < 0:
+        step = 0.0
+    mu -= step
+    return mu, step <= 1e-15 * (1.0 + abs(mu))
+
+
 @njit(cache=True)
 def _newton3(a, b, c, x, y, z, f, mu):
     """Largest root of det(H + mu I) = f by monotone Newton from ``mu`` (right of the root)."""
@@ -36,11 +46,8 @@ def _newton3(a, b, c, x, y, z, f, mu):
     for _ in range(60):
         p = ((mu + c2) * mu + c1) * mu + c0 - f
         dp = (3.0 * mu + 2.0 * c2) * mu + c1
-        step = p / dp if dp > 0 else 0.0
-        if step < 0:
-            step = 0.0
-        mu -= step
-        if step <= 1e-15 * (1.0 + abs(mu)):
+        mu, done = _descend(mu, p, dp)
+        if done:
             break
     return mu
 
@@ -92,11 +99,8 @@ def _path_face(H, k, l, f, A, upper):
         dl = (Hll + mu) * (Hmm + mu) - Hlm * Hlm
         q = dk * dl - f * (Hmm + mu)
         dq = (Hkk + Hmm + 2 * mu) * dl + dk * (Hll + Hmm + 2 * mu) - f
-        step = q / dq if dq > 0 else 0.0
-        if step < 0:
-            step = 0.0
-        mu -= step
-        if step <= 1e-15 * (1.0 + abs(mu)):
+        mu, done = _descend(mu, p=q, dp=dq)
+        if done:
             break
     M = np.empty((3, 3))
     for i in range(3):
@@ -397,3 +401,18 @@ def optimal_controls_2d(diag, cp, cm, f, sign_tol):
         hess[i, 0, 1] = hess[i, 1, 0] = bb
         value[i] = best
     return value, controls, hess, constrained
+
+
+def warm_up() -> None:
+    """Load (or compile, the first time on a machine) every kernel on tiny inputs."""
+    from itertools import product
+
+    combos = np.array(list(product((1, -1), repeat=3)), dtype=np.int64)
+    faces = np.array([sg for sg in product((1, -1, 0), repeat=3) if 0 in sg], dtype=np.int64)
+    from .stencils import offsets
+
+    offsets_2d = offsets(2)
+    z3, z2, f = np.zeros((1, 3)), np.zeros((1, 2)), np.ones(1)
+    optimal_controls_3d(z3, z3, z3, f, 1e-12, combos, faces)
+    optimal_controls_2d(z2, np.zeros((1, 1)), np.zeros((1, 1)), f, 1e-12)
+    build_pattern(2, 2, np.array(offsets_2d, dtype=np.int64))

@@ -201,6 +201,12 @@ class MultigridSolver:
 LINEAR_SOLVERS = ("auto", "direct", "multigrid")
 
 
+def preload() -> None:
+    """Import PyAMG now (0.4 s here), so that start-up is not counted as solve time."""
+    import pyamg  # noqa: F401
+    from pyamg.relaxation import smoothing  # noqa: F401
+
+
 def make_linear_solver(name: str, n: int, dim: int) -> LinearSolver:
     """Backend by name: ``"direct"``, ``"multigrid"`` or ``"auto"``.
 

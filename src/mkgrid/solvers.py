@@ -64,12 +64,13 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
+from ._optional import available
 from .controls import ControlField, optimal_controls, thesis_angles
 from .density import Density, as_density
 from .diagnostics import Diagnostics, diagnose
 from .errors import InputError
 from .grid import Grid, refine_cubic
-from .linalg import LINEAR_SOLVERS, make_linear_solver
+from .linalg import LINEAR_SOLVERS, make_linear_solver, preload
 from .stencils import gradient, monotone_violations, operator_coefficients, pattern, second_differences
 
 __all__ = ["NewtonOptions", "ThesisOptions", "IterationRecord", "GridResult", "METHODS", "solve",
@@ -315,8 +316,8 @@ class GridResult:
         Per iteration on the finest grid (coarse levels in ``coarse_history``).
     timings : dict
         Seconds spent in ``controls``, ``assembly``, ``setup`` and ``solve``
-        (linear solves), ``normalisation`` (mass quadrature, not part of
-        ``wall_time``) and ``wall_time`` (the solve).
+        (linear solves), ``normalisation`` (mass quadrature) and ``startup``
+        (loading compiled kernels), neither part of ``wall_time`` (the solve).
     """
 
     n: int
@@ -616,6 +617,14 @@ def solve(density=1, *, n: int = 80, dim: int | None = None, method: str = "newt
     dens.validate_on(grid.points, " (a grid vertex)")
     dens.validate_on(grid.cell_centres, " (a cell centre)")
     t0 = time.perf_counter()
+    # start-up, not solve: import PyAMG and load the compiled kernels before the clock starts
+    preload()
+    if available("numba"):
+        from ._kernels import warm_up
+
+        warm_up()
+    t_start = time.perf_counter() - t0
+    t0 = time.perf_counter()
     unit = dens.normalized()
     t_norm = time.perf_counter() - t0
     timer = Timer()
@@ -629,7 +638,7 @@ def solve(density=1, *, n: int = 80, dim: int | None = None, method: str = "newt
     if not out.converged:
         log.warning("%s", out.message)
     timings = {"controls": timer.controls, "assembly": timer.assembly, "setup": timer.setup,
-               "solve": timer.solve, "normalisation": t_norm, "wall_time": wall}
+               "solve": timer.solve, "normalisation": t_norm, "startup": t_start, "wall_time": wall}
     return GridResult(
         n=grid.n, dim=dim, method=method, options=opts, density=unit,
         vertices=st.vertices, potential=grid.quadratic() + v, controls=st.field.controls, value=st.value,

@@ -291,7 +291,7 @@ def pattern(grid: Grid, backend: str = "auto") -> StencilPattern:
         require("numba")
         from ._kernels import build_pattern
 
-        arrays = build_pattern(grid.n, grid.dim, np.ascontiguousarray(offsets(grid.dim), dtype=np.int64))
+        arrays = build_pattern(grid.n, grid.dim, np.array(offsets(grid.dim), dtype=np.int64))
         for a in arrays:
             a.setflags(write=False)
         return StencilPattern(grid, *arrays)

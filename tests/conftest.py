@@ -1,0 +1,17 @@
+"""Shared fixtures: small solved grids, computed once per test session."""
+
+import pytest
+
+import mkgrid
+
+
+@pytest.fixture(scope="session")
+def result2():
+    """Example 1 on 12 x 12 cells."""
+    return mkgrid.solve(1, n=12)
+
+
+@pytest.fixture(scope="session")
+def result3():
+    """Example 4 on 5 x 5 x 5 cells."""
+    return mkgrid.solve(4, n=5)
