@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
+import math
 import os
 import platform
 import subprocess
@@ -20,7 +21,8 @@ HERE = Path(__file__).resolve().parent
 
 _CHILD = (
     "import json, sys, mkgrid; k, n, m = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]; "
-    "r = mkgrid.solve(k, n=n, method=m); print(json.dumps(r.report()))"
+    "opts = {'tol': 1e-12} if m == 'reference' else {}; "
+    "r = mkgrid.solve(k, n=n, method='newton' if m == 'reference' else m, **opts); print(json.dumps(r.report()))"
 )
 
 
@@ -60,6 +62,9 @@ def cases(full: bool):
         for n in (256, 512, 1024):
             yield 1, n, "newton"
         yield 4, 128, "newton"
+        # the same grids solved to tol = 1e-12: the "converged" check of issue 4
+        for k, n in ((1, 80), (1, 1024), (4, 80), (5, 80), (6, 80)):
+            yield k, n, "reference"
 
 
 def main(argv=None):
@@ -112,7 +117,7 @@ def render(rows, command, header) -> str:
         "d^(1/n) | peak MiB | controls s | assembly s | setup s | solve s | converged |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for row in rows:
+    for row in (x for x in rows if x["method"] != "reference"):
         r, th = row["report"], row["thesis"]
         t = r["timings_s"]
         speedup = f"{th[2] / r['wall_time_s']:.0f}×" if th else "—"
@@ -133,8 +138,54 @@ def render(rows, command, header) -> str:
     total = sum(r["report"]["wall_time_s"] for r in rows
                 if r["method"] == "newton" and r["thesis"] is not None)
     lines += ["", f"All thesis-table runs done with the default method (N = 80³ only with `--full`): "
-              f"{total:.1f} s together.", "", "![time against vertices](benchmarks/scaling.png)", ""]
+              f"{total:.1f} s together.", ""]
+    lines += targets(by, total)
+    lines += ["", "## Converged? Default stopping rule against a solve to tol = 1e-12", "",
+              "The default stops at max|μ − κ| ≤ 1e-5 (docs/method.md). Issue 4 counts a run as converged "
+              "when its Error equals the reference's to 3 significant digits.", "",
+              "| example | n | Error (default) | Error (tol 1e-12) | relative difference | 3 digits |",
+              "|---|---|---|---|---|---|"]
+    for (k, n, m), ref in by.items():
+        if m == "reference" and (k, n, "newton") in by:
+            e, e_ref = by[(k, n, "newton")]["error"], ref["error"]
+            same = f"{e:.3g}" == f"{e_ref:.3g}" or abs(e - e_ref) <= 5e-4 * abs(e_ref)
+            lines.append(f"| {k} | {n} | {e:.6e} | {e_ref:.6e} | {abs(e - e_ref) / e_ref:.1e} | "
+                         f"{'yes' if same else 'no'} |")
+    lines += ["", "![time against vertices](benchmarks/scaling.png)", ""]
+    for k, dim in ((1, 2), (4, 3)):
+        pts = sorted(((n + 1) ** dim, r["wall_time_s"]) for (e, n, m), r in by.items() if e == k and m == "newton")
+        if len(pts) >= 2:
+            (x0, y0), (x1, y1) = pts[-2], pts[-1]
+            slope = math.log(y1 / y0) / math.log(x1 / x0)
+            lines.append(f"Cost growth, example {k} ({dim}-D), default method: time ∝ vertices^{slope:.2f} "
+                         f"between its two largest runs ({x0} and {x1} vertices).  ")
     return "\n".join(lines)
+
+
+TARGETS = [  # issue 4: (label, example, n, seconds, MiB)
+    ("Example 1, 80²", 1, 80, 0.1, None),
+    ("Example 1, 1024²", 1, 1024, 5.0, 2048),
+    ("Example 4, 80³", 4, 80, 5.0, 2048),
+    ("Example 4, 128³", 4, 128, 20.0, 6144),
+]
+
+
+def targets(by, total) -> list:
+    out = ["## Targets (issue 4), default method", "",
+           "| run | thesis | target | measured | peak MiB | met |", "|---|---|---|---|---|---|"]
+    for label, k, n, sec, mib in TARGETS:
+        r = by.get((k, n, "newton"))
+        if r is None:
+            out.append(f"| {label} | | ≤ {sec} s | not run (use --full) | | |")
+            continue
+        ok = r["wall_time_s"] <= sec and (mib is None or r["peak_memory_mib"] <= mib)
+        thesis = {(1, 80): "124 s", (4, 80): "2.8·10⁵ s"}.get((k, n), "—")
+        limit = f"≤ {sec} s" + (f", ≤ {mib / 1024:.0f} GiB" if mib else "")
+        out.append(f"| {label} | {thesis} | {limit} | {r['wall_time_s']:.3f} s | {r['peak_memory_mib']:.0f} | "
+                   f"{'yes' if ok else 'no'} |")
+    out.append(f"| all 24 runs of Tables 4.1–4.6 | ≈ 10⁶ s | ≤ 60 s | {total:.1f} s | | "
+               f"{'yes' if total <= 60 else 'no'} |")
+    return out
 
 
 def plot_scaling(rows, path):
@@ -143,16 +194,24 @@ def plot_scaling(rows, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4.5))
-    for dim, marker in ((2, "o"), (3, "s")):
-        for method, style in (("newton", "-"), ("thesis", "--")):
-            pts = sorted(((r["n"] + 1) ** dim, r["report"]["wall_time_s"]) for r in rows
-                         if r["method"] == method and (r["example"] <= 3) == (dim == 2))
-            if pts:
-                x, y = zip(*pts)
-                ax.loglog(x, y, style, marker=marker, label=f"{dim}-D {method}", alpha=0.8)
+    fig, ax = plt.subplots(figsize=(6.5, 4.8))
+    styles = {("newton", 2): ("C0", "-", "o"), ("thesis", 2): ("C1", "--", "o"),
+              ("newton", 3): ("C2", "-", "s"), ("thesis", 3): ("C3", "--", "s")}
+    for (method, dim), (color, line, marker) in styles.items():
+        main = 1 if dim == 2 else 4
+        pts = sorted(((r["n"] + 1) ** dim, r["report"]["wall_time_s"]) for r in rows
+                     if r["method"] == method and r["example"] == main)
+        others = [((r["n"] + 1) ** dim, r["report"]["wall_time_s"]) for r in rows
+                  if r["method"] == method and r["example"] != main and (r["example"] <= 3) == (dim == 2)]
+        if pts:
+            x, y = zip(*pts)
+            ax.loglog(x, y, line, color=color, marker=marker, label=f"{dim}-D {method} (example {main})")
+        if others:
+            x, y = zip(*others)
+            ax.loglog(x, y, linestyle="none", color=color, marker=marker, alpha=0.35, markersize=4)
     xs = [1e2, 1e6]
-    ax.loglog(xs, [1e-4 * x / xs[0] * 10 for x in xs], ":", color="grey", label="slope 1")
+    ax.loglog(xs, [1e-3 * x / xs[0] for x in xs], ":", color="grey", label="slope 1 (linear cost)")
+    ax.set_title("faint markers: the other thesis examples")
     ax.set_xlabel("vertices")
     ax.set_ylabel("solve wall time (s)")
     ax.legend()
