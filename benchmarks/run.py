@@ -21,7 +21,7 @@ HERE = Path(__file__).resolve().parent
 
 _CHILD = (
     "import json, sys, mkgrid; k, n, m = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]; "
-    "opts = {'tol': 1e-12} if m == 'reference' else {}; "
+    "opts = {'tol': 1e-10} if m == 'reference' else {}; "
     "r = mkgrid.solve(k, n=n, method='newton' if m == 'reference' else m, **opts); print(json.dumps(r.report()))"
 )
 
@@ -62,7 +62,8 @@ def cases(full: bool):
         for n in (256, 512, 1024):
             yield 1, n, "newton"
         yield 4, 128, "newton"
-        # the same grids solved to tol = 1e-12: the "converged" check of issue 4
+        # the same grids solved to tol = 1e-10: the "converged" check of issue 4
+        # (1e-12 is below what rounding allows at 1024^2: second differences divide by h^2)
         for k, n in ((1, 80), (1, 1024), (4, 80), (5, 80), (6, 80)):
             yield k, n, "reference"
 
@@ -140,10 +141,10 @@ def render(rows, command, header) -> str:
     lines += ["", f"All thesis-table runs done with the default method (N = 80³ only with `--full`): "
               f"{total:.1f} s together.", ""]
     lines += targets(by, total)
-    lines += ["", "## Converged? Default stopping rule against a solve to tol = 1e-12", "",
-              "The default stops at max|μ − κ| ≤ 1e-5 (docs/method.md). Issue 4 counts a run as converged "
-              "when its Error equals the reference's to 3 significant digits.", "",
-              "| example | n | Error (default) | Error (tol 1e-12) | relative difference | 3 digits |",
+    lines += ["", "## Converged? Default stopping rule against a solve to tol = 1e-10", "",
+              "The default stops at max|μ − κ| ≤ 1e-5·min(1, (80/N)²) (docs/method.md). Issue 4 counts a run "
+              "as converged when its Error equals the reference's to 3 significant digits.", "",
+              "| example | n | Error (default) | Error (tol 1e-10) | relative difference | 3 digits |",
               "|---|---|---|---|---|---|"]
     for (k, n, m), ref in by.items():
         if m == "reference" and (k, n, "newton") in by:

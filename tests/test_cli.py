@@ -33,7 +33,7 @@ def test_solve_writes_all_files(capsys, tmp_path):
     data = load_npz(out_dir / "grid.npz")
     assert data["vertices"].shape == (13, 13, 2)
     np.testing.assert_allclose(data["vertices"], ref.vertices, atol=1e-12)
-    assert (out_dir / "grid.vtk").read_text().splitlines()[4] == "DIMENSIONS 13 13 1"
+    assert (out_dir / "grid.vtk").read_bytes().split(b"\n")[4] == b"DIMENSIONS 13 13 1"
     assert "converged: yes" in out
     assert f"Error: {ref.diagnostics.error:.3e}" in out
     assert f"d^(1/2): {ref.diagnostics.displacement_root:.4f}" in out
@@ -47,7 +47,7 @@ def test_solve_density_3d_no_plots_quiet(capsys, tmp_path):
     assert code == 0 and out == "" and err == ""
     assert sorted(p.name for p in tmp_path.iterdir()) == ["grid.npz", "grid.vtk", "report.json"]
     assert load_npz(tmp_path / "grid.npz")["vertices"].shape == (5, 5, 5, 3)
-    assert (tmp_path / "grid.vtk").read_text().splitlines()[4] == "DIMENSIONS 5 5 5"
+    assert (tmp_path / "grid.vtk").read_bytes().split(b"\n")[4] == b"DIMENSIONS 5 5 5"
 
 
 def test_solve_defaults(monkeypatch, capsys, tmp_path):

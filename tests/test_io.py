@@ -77,7 +77,7 @@ def _header(path):
 
 def test_vtk_2d_header_and_meshio(result2, tmp_path):
     r, n, m = result2, 12, 13
-    path = save_vtk(r, tmp_path / "grid.vtk")
+    path = save_vtk(r, tmp_path / "grid.vtk", binary=False)
     lines, keys = _header(path)
     assert lines[0] == "# vtk DataFile Version 3.0"
     assert lines[1].startswith("mkgrid 2-D grid, n=12")
@@ -109,7 +109,7 @@ def test_vtk_2d_header_and_meshio(result2, tmp_path):
 
 def test_vtk_3d_points_and_cells(result3, tmp_path):
     r, n, m = result3, 5, 6
-    path = save_vtk(r, tmp_path / "grid3.vtk")
+    path = save_vtk(r, tmp_path / "grid3.vtk", binary=False)
     lines, keys = _header(path)
     assert lines[3] == "DATASET STRUCTURED_GRID"
     assert lines[4] == "DIMENSIONS 6 6 6"
@@ -125,3 +125,22 @@ def test_vtk_3d_points_and_cells(result3, tmp_path):
     np.testing.assert_allclose(jac, r.jacobian, rtol=1e-15)
     assert np.all(np.isfinite(mesh.point_data["density"])) and math.isclose(
         float(mesh.point_data["density"].ravel()[0]), float(r.density(r.vertices[0, 0, 0])), rel_tol=1e-15)
+
+
+@pytest.mark.parametrize("which", ["result2", "result3"])
+def test_vtk_binary_equals_ascii(which, request, tmp_path):
+    """The default binary file carries exactly the data of the ASCII one."""
+    r = request.getfixturevalue(which)
+    binary = save_vtk(r, tmp_path / "b.vtk")
+    ascii_ = save_vtk(r, tmp_path / "a.vtk", binary=False)
+    head = binary.read_bytes()[:200].split(b"\n")
+    assert head[2] == b"BINARY" and head[3] == b"DATASET STRUCTURED_GRID"
+    assert binary.stat().st_size < ascii_.stat().st_size
+    mb, ma = meshio.read(binary), meshio.read(ascii_)
+    np.testing.assert_array_equal(mb.points, ma.points)
+    for name in ("jacobian", "target_jacobian"):
+        np.testing.assert_array_equal(mb.cell_data[name][0], ma.cell_data[name][0])
+    np.testing.assert_array_equal(mb.point_data["density"], ma.point_data["density"])
+    d = r.dim
+    pts = mb.points.reshape((r.n + 1,) * d + (3,)).transpose(tuple(range(d - 1, -1, -1)) + (d,))
+    np.testing.assert_allclose(pts[..., :d], r.vertices, rtol=0, atol=0)

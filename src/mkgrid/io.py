@@ -147,14 +147,19 @@ def vtk_order(field: np.ndarray, vector: bool = False) -> np.ndarray:
     return field.transpose(tuple(range(d - 1, -1, -1)) + (d,)).reshape(-1, field.shape[-1])
 
 
-def _write_values(f, values: np.ndarray, per_line: int = 6) -> None:
+def _write_values(f, values: np.ndarray, binary: bool, per_line: int = 6) -> None:
     values = np.asarray(values, dtype=float).ravel()
+    if binary:
+        # legacy VTK binary data are big-endian
+        f.write(values.astype(">f8").tobytes())
+        f.write(b"\n")
+        return
     for s in range(0, values.size, per_line):
-        f.write(" ".join(f"{v:.17g}" for v in values[s:s + per_line]) + "\n")
+        f.write((" ".join(f"{v:.17g}" for v in values[s:s + per_line]) + "\n").encode("ascii"))
 
 
-def save_vtk(result, path) -> Path:
-    """Write the deformed grid as a legacy ASCII VTK ``STRUCTURED_GRID`` file.
+def save_vtk(result, path, *, binary: bool = True) -> Path:
+    """Write the deformed grid as a legacy VTK ``STRUCTURED_GRID`` file.
 
     Parameters
     ----------
@@ -162,6 +167,9 @@ def save_vtk(result, path) -> Path:
         A solve's result.
     path : str or path-like
         The ``.vtk`` file to write.
+    binary : bool
+        Binary (default; big-endian doubles, about 3x smaller and far faster to
+        write) or ASCII data.
 
     Returns
     -------
@@ -190,22 +198,30 @@ def save_vtk(result, path) -> Path:
     dims = (n + 1, n + 1, n + 1 if d == 3 else 1)
     npts, ncells = points.shape[0], n**d
     rho = result.density(np.clip(vertices, 0.0, 1.0))
-    with path.open("w", encoding="ascii") as f:
-        f.write("# vtk DataFile Version 3.0\n")
-        title = f"mkgrid {d}-D grid, n={n}, method={result.method}, density={result.density.name}"
-        f.write(" ".join(title.split())[:255] + "\n")
-        f.write("ASCII\n")
-        f.write("DATASET STRUCTURED_GRID\n")
-        f.write(f"DIMENSIONS {dims[0]} {dims[1]} {dims[2]}\n")
-        f.write(f"POINTS {npts} double\n")
-        for p in points:
-            f.write(f"{p[0]:.17g} {p[1]:.17g} {p[2]:.17g}\n")
-        f.write(f"\nCELL_DATA {ncells}\n")
+    title = " ".join(f"mkgrid {d}-D grid, n={n}, method={result.method}, density={result.density.name}".split())
+    with path.open("wb") as f:
+        def line(text):
+            f.write((text + "\n").encode("ascii", "replace"))
+
+        line("# vtk DataFile Version 3.0")
+        line(title[:255])
+        line("BINARY" if binary else "ASCII")
+        line("DATASET STRUCTURED_GRID")
+        line(f"DIMENSIONS {dims[0]} {dims[1]} {dims[2]}")
+        line(f"POINTS {npts} double")
+        if binary:
+            _write_values(f, points, True)
+        else:
+            for p in points:
+                line(f"{p[0]:.17g} {p[1]:.17g} {p[2]:.17g}")
+        line(f"CELL_DATA {ncells}")
         for name, values in (("jacobian", result.jacobian), ("target_jacobian", result.target_jacobian)):
-            f.write(f"SCALARS {name} double 1\nLOOKUP_TABLE default\n")
-            _write_values(f, vtk_order(values))
-        f.write(f"\nPOINT_DATA {npts}\n")
-        f.write("SCALARS density double 1\nLOOKUP_TABLE default\n")
-        _write_values(f, vtk_order(rho))
+            line(f"SCALARS {name} double 1")
+            line("LOOKUP_TABLE default")
+            _write_values(f, vtk_order(values), binary)
+        line(f"POINT_DATA {npts}")
+        line("SCALARS density double 1")
+        line("LOOKUP_TABLE default")
+        _write_values(f, vtk_order(rho), binary)
     log.info("wrote %s", path)
     return path

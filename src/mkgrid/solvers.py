@@ -98,11 +98,13 @@ class NewtonOptions:
 
     Parameters
     ----------
-    tol : float
+    tol : float, optional
         Stop when :math:`\\max_i|\\mu_i - \\kappa|` is at most ``tol``.  The
-        default 1e-5 reproduces the equidistribution error of a solve to 1e-12
-        to three significant digits (measured on Examples 1-4, 6; see
-        ``docs/method.md``) and the vertices to about 1e-6.
+        default, :math:`10^{-5}\\min(1, (80/N)^2)`, follows the discretisation
+        error (a residual perturbs :math:`J_{num}` by about its size, and
+        :math:`|J_{num}-J'| \\approx 100h^2` pointwise): it reproduces the
+        equidistribution error of a tightly solved reference to three
+        significant digits (``BENCHMARKS.md``, ``docs/method.md``).
     coarse_tol : float
         Tolerance of the coarse levels of a nested solve (they only provide
         the initial guess, whose error is dominated by the coarse grid's
@@ -121,7 +123,7 @@ class NewtonOptions:
         ``"auto"``, ``"direct"`` or ``"multigrid"``.
     """
 
-    tol: float = 1e-5
+    tol: float | None = None
     coarse_tol: float = 1e-3
     maxiter: int = 50
     linearize_density: bool = True
@@ -130,7 +132,8 @@ class NewtonOptions:
     linear_solver: str = "auto"
 
     def __post_init__(self):
-        _check_positive("tol", self.tol)
+        if self.tol is not None:
+            _check_positive("tol", self.tol)
         _check_positive("coarse_tol", self.coarse_tol)
         _check_positive("maxiter", self.maxiter, integer=True)
         for name in ("linearize_density", "nested", "line_search"):
@@ -189,8 +192,13 @@ METHODS = {"newton": NewtonOptions, "policy": NewtonOptions, "thesis": ThesisOpt
 _METHOD_DEFAULTS = {"newton": {}, "policy": {"linearize_density": False, "nested": False}, "thesis": {}}
 
 
-def make_options(method: str, options: dict):
-    """Validated options object of ``method`` from keyword arguments."""
+def default_tol(n: int) -> float:
+    """Default Newton/policy tolerance on ``n`` cells per side: ``1e-5 * min(1, (80/n)**2)``."""
+    return 1e-5 * min(1.0, (80.0 / n) ** 2)
+
+
+def make_options(method: str, options: dict, n: int | None = None):
+    """Validated options object of ``method`` from keyword arguments (``n`` resolves the default tol)."""
     if method not in METHODS:
         raise InputError(f"unknown method {method!r}: choose one of {', '.join(METHODS)}")
     cls = METHODS[method]
@@ -199,7 +207,10 @@ def make_options(method: str, options: dict):
     if unknown:
         raise InputError(f"unknown option{'s' if len(unknown) > 1 else ''} {', '.join(unknown)} for method "
                          f"{method!r}; valid: {', '.join(sorted(names))}")
-    return cls(**{**_METHOD_DEFAULTS[method], **options})
+    opts = cls(**{**_METHOD_DEFAULTS[method], **options})
+    if isinstance(opts, NewtonOptions) and opts.tol is None:
+        opts = replace(opts, tol=default_tol(n) if n is not None else 1e-5)
+    return opts
 
 
 # ---------------------------------------------------------------------------
@@ -612,7 +623,7 @@ def solve(density=1, *, n: int = 80, dim: int | None = None, method: str = "newt
         else:
             dim = 2
     grid = Grid(n, dim)
-    opts = make_options(method, options)
+    opts = make_options(method, options, grid.n)
     dens = as_density(density, dim)
     dens.validate_on(grid.points, " (a grid vertex)")
     dens.validate_on(grid.cell_centres, " (a cell centre)")
