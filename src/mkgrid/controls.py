@@ -423,13 +423,6 @@ def _optimal_controls_numba(diag, cross_plus, cross_minus, f, sign_tol):
     return ControlField(value.reshape(shape), A, H.reshape(shape + (d, d)), source, constrained.reshape(shape))
 
 
-def _face_patterns(P):
-    """Sign patterns (+1, -1, or 0 = control fixed at zero) with at least one zero."""
-    for signs in product((1, -1, 0), repeat=P):
-        if 0 in signs:
-            yield signs
-
-
 # ---------------------------------------------------------------------------
 # the thesis's parametrisations (3.1)-(3.5)
 # ---------------------------------------------------------------------------

@@ -83,13 +83,11 @@ log = logging.getLogger(__name__)
 # options
 # ---------------------------------------------------------------------------
 
-def _check_positive(name, value, *, integer=False, allow_zero=False):
+def _check_positive(name, value, *, integer=False):
     number = (int, np.integer) if integer else (int, float, np.floating, np.integer)
-    ok_type = isinstance(value, number)
-    if isinstance(value, bool) or not ok_type or not np.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
+    if isinstance(value, bool) or not isinstance(value, number) or not np.isfinite(value) or value <= 0:
         kind = "an integer" if integer else "a number"
-        bound = ">= 0" if allow_zero else "> 0"
-        raise InputError(f"option {name} must be {kind} {bound}, got {value!r}")
+        raise InputError(f"option {name} must be {kind} > 0, got {value!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -223,7 +221,6 @@ class State:
 
     v: np.ndarray
     vertices: np.ndarray
-    f: np.ndarray
     field: ControlField
 
     @property
@@ -260,10 +257,10 @@ class Problem:
         diag, cp, cm = second_differences(v, h)
         field = optimal_controls(diag, cp, cm, f)
         self.timer.controls += time.perf_counter() - t
-        return State(v, vertices, f, field)
+        return State(v, vertices, field)
 
-    def matrix(self, state: State, *, drift: bool = False, shift: float = 0.0, pin: float = 0.0):
-        """Assembled :math:`L_A` (+ upwind density term) + ``shift`` I + ``pin`` at the pinned vertex."""
+    def matrix(self, state: State, *, drift: bool = False, shift: float = 0.0, pin: bool = False):
+        """Assembled :math:`L_A` (+ the density linearisation) + ``shift`` I; ``pin`` doubles the pinned diagonal."""
         t = time.perf_counter()
         c = None
         if drift:
@@ -279,7 +276,7 @@ class Problem:
         if shift:
             K.data[self.pattern.diagonal] += shift
         if pin:
-            K.data[self.pattern.diagonal[self.pin]] += pin
+            K.data[self.pattern.diagonal[self.pin]] *= 2.0
         self.timer.assembly += time.perf_counter() - t
         return K
 
@@ -410,7 +407,7 @@ class _Outcome:
 
 
 def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, backend) -> _Outcome:
-    """Newton / policy iteration with the pinned null space (methods ``newton``, ``policy``)."""
+    """Newton / policy iteration on the singular Neumann system (methods ``newton``, ``policy``)."""
     grid = problem.grid
     st = problem.evaluate(v0)
     kappa = float(np.mean(st.value))
@@ -474,8 +471,7 @@ def _null_space_step(problem: Problem, st: State, opts, backend, rhs, rtol, y2):
     """
     p = problem.pin
     if backend.name == "direct":
-        K = problem.matrix(st, drift=opts.linearize_density)
-        K.data[problem.pattern.diagonal[p]] *= 2.0
+        K = problem.matrix(st, drift=opts.linearize_density, pin=True)
         t = time.perf_counter()
         solve = backend.setup(K)
         problem.timer.setup += time.perf_counter() - t
