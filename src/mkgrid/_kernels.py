@@ -119,6 +119,25 @@ def _admissible(A, s0, s1, s2, tol):
     return s0 * A[0, 1] >= -tol and s1 * A[0, 2] >= -tol and s2 * A[1, 2] >= -tol
 
 
+@njit(cache=True, inline="always")
+def _store_hessian(H, a, b, c, x, y, z):
+    H[0, 0], H[1, 1], H[2, 2] = a, b, c
+    H[0, 1] = H[1, 0] = x
+    H[0, 2] = H[2, 0] = y
+    H[1, 2] = H[2, 1] = z
+
+
+@njit(cache=True, inline="always")
+def _match_stencil(A, s0, s1, s2):
+    """The stencil used must match the control: tiny wrong-signed entries become zero."""
+    if s0 * A[0, 1] < 0:
+        A[0, 1] = A[1, 0] = 0.0
+    if s1 * A[0, 2] < 0:
+        A[0, 2] = A[2, 0] = 0.0
+    if s2 * A[1, 2] < 0:
+        A[1, 2] = A[2, 1] = 0.0
+
+
 @njit(cache=True)
 def _certified(a, b, c, cp, cm, f, f13, tol, best_A, best_H):
     r"""Shortcut with a certificate; returns the value, or NaN when it does not apply.
@@ -166,16 +185,8 @@ def _certified(a, b, c, cp, cm, f, f13, tol, best_A, best_H):
     if not _admissible_full(a + tmu, b + tmu, c + tmu, x, y, z, t0, t1, t2, tol):
         return np.nan
     _inverse_into(a + tmu, b + tmu, c + tmu, x, y, z, best_A)
-    best_H[0, 0], best_H[1, 1], best_H[2, 2] = a, b, c
-    best_H[0, 1] = best_H[1, 0] = x
-    best_H[0, 2] = best_H[2, 0] = y
-    best_H[1, 2] = best_H[2, 1] = z
-    if t0 * best_A[0, 1] < 0:
-        best_A[0, 1] = best_A[1, 0] = 0.0
-    if t1 * best_A[0, 2] < 0:
-        best_A[0, 2] = best_A[2, 0] = 0.0
-    if t2 * best_A[1, 2] < 0:
-        best_A[1, 2] = best_A[2, 1] = 0.0
+    _store_hessian(best_H, a, b, c, x, y, z)
+    _match_stencil(best_A, t0, t1, t2)
     return top
 
 
@@ -211,10 +222,7 @@ def _vertex(d, cp, cm, f, tol, combos, faces, A, H, best_A, best_H, mus, oks):
         if ok and mu > best:
             best = mu
             _inverse_into(a + mu, b + mu, c + mu, x, y, z, best_A)
-            best_H[0, 0], best_H[1, 1], best_H[2, 2] = a, b, c
-            best_H[0, 1] = best_H[1, 0] = x
-            best_H[0, 2] = best_H[2, 0] = y
-            best_H[1, 2] = best_H[2, 1] = z
+            _store_hessian(best_H, a, b, c, x, y, z)
             sig0, sig1, sig2 = s0, s1, s2
     constrained = False
     if top > best:
@@ -258,19 +266,10 @@ def _vertex(d, cp, cm, f, tol, combos, faces, A, H, best_A, best_H, mus, oks):
                 if mu > best and _admissible(A, s0, s1, s2, tol):
                     best = mu
                     best_A[:, :] = A
-                    best_H[0, 0], best_H[1, 1], best_H[2, 2] = a, b, c
-                    best_H[0, 1] = best_H[1, 0] = x
-                    best_H[0, 2] = best_H[2, 0] = y
-                    best_H[1, 2] = best_H[2, 1] = z
+                    _store_hessian(best_H, a, b, c, x, y, z)
                     sig0, sig1, sig2 = s0, s1, s2
                     constrained = True
-    # the stencil used must match the control: tiny wrong-signed entries become zero
-    if sig0 * best_A[0, 1] < 0:
-        best_A[0, 1] = best_A[1, 0] = 0.0
-    if sig1 * best_A[0, 2] < 0:
-        best_A[0, 2] = best_A[2, 0] = 0.0
-    if sig2 * best_A[1, 2] < 0:
-        best_A[1, 2] = best_A[2, 1] = 0.0
+    _match_stencil(best_A, sig0, sig1, sig2)
     return best, constrained
 
 

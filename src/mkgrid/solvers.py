@@ -469,27 +469,21 @@ def _null_space_step(problem: Problem, st: State, opts, backend, rhs, rtol, y2):
     :math:`\varepsilon(y - \bar y\mathbf 1)`, a relative error of about
     :math:`\varepsilon/\lambda_1 \approx 3\cdot10^{-4}` (an inexact Newton step).
     """
-    p = problem.pin
-    if backend.name == "direct":
-        K = problem.matrix(st, drift=opts.linearize_density, pin=True)
-        t = time.perf_counter()
-        solve = backend.setup(K)
-        problem.timer.setup += time.perf_counter() - t
-        t = time.perf_counter()
-        y1 = solve(rhs, rtol=rtol)
-        y2 = solve(np.ones_like(rhs), x0=y2, rtol=rtol)
-        problem.timer.solve += time.perf_counter() - t
-        dk = -y1[p] / y2[p]
-        return y1 + dk * y2, dk, y2
-    K = problem.matrix(st, drift=opts.linearize_density, shift=NULL_SPACE_SHIFT)
+    exact = backend.name == "direct"
+    K = problem.matrix(st, drift=opts.linearize_density, pin=exact, shift=0.0 if exact else NULL_SPACE_SHIFT)
     t = time.perf_counter()
     solve = backend.setup(K)
     problem.timer.setup += time.perf_counter() - t
     t = time.perf_counter()
-    y = solve(rhs, rtol=rtol)
+    y1 = solve(rhs, rtol=rtol)
+    if exact:
+        y2 = solve(np.ones_like(rhs), x0=y2, rtol=rtol)
     problem.timer.solve += time.perf_counter() - t
-    mean = float(np.mean(y))
-    return y - mean, -NULL_SPACE_SHIFT * mean, None
+    if exact:
+        dk = -y1[problem.pin] / y2[problem.pin]
+        return y1 + dk * y2, dk, y2
+    mean = float(np.mean(y1))
+    return y1 - mean, -NULL_SPACE_SHIFT * mean, None
 
 
 def thesis_algorithm(problem: Problem, opts: ThesisOptions, v0: np.ndarray, backend) -> _Outcome:
