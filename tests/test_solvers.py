@@ -226,3 +226,22 @@ def test_boundary_vertices_stay_on_boundary_3d():
     assert r.converged
     assert _boundary_exact(r.vertices)
     assert r.diagnostics.tangled_cells == 0
+
+
+def test_resume_from_a_saved_potential(tmp_path):
+    """A saved potential restarts the solver where it stopped; wrong shapes are refused."""
+    from mkgrid.io import load_npz, save_npz
+
+    full = mkgrid.solve(1, n=16, tol=1e-10)
+    first = mkgrid.solve(1, n=16, tol=1e-10, maxiter=1, nested=False)
+    assert not first.converged
+    path = save_npz(first, tmp_path / "grid.npz")
+    resumed = mkgrid.solve(1, n=16, tol=1e-10, initial_potential=load_npz(path)["potential"])
+    assert resumed.converged
+    np.testing.assert_allclose(resumed.vertices, full.vertices, atol=1e-9)
+    again = mkgrid.solve(1, n=16, tol=1e-10, initial_potential=full.potential)
+    assert again.converged and again.iterations <= 1
+    with pytest.raises(mkgrid.InputError, match=r"initial_potential has shape \(9, 9\), expected \(17, 17\)"):
+        mkgrid.solve(1, n=16, initial_potential=np.zeros((9, 9)))
+    with pytest.raises(mkgrid.InputError, match="initial_potential contains non-finite values"):
+        mkgrid.solve(1, n=16, initial_potential=np.full((17, 17), np.nan))

@@ -555,12 +555,15 @@ def thesis_algorithm(problem: Problem, opts: ThesisOptions, v0: np.ndarray, back
                     opts.maxiter, fevals, history)
 
 
-def _run(grid: Grid, density: Density, method: str, opts, timer: Timer, coarse_history: list, level: int = 0):
+def _run(grid: Grid, density: Density, method: str, opts, timer: Timer, coarse_history: list, level: int = 0,
+         v0: np.ndarray | None = None):
     problem = Problem(grid, density, timer)
     backend = make_linear_solver(opts.linear_solver, grid.n, grid.dim)
-    v0 = np.zeros(grid.shape)
     if method == "thesis":
-        return thesis_algorithm(problem, opts, v0, backend), backend
+        return thesis_algorithm(problem, opts, np.zeros(grid.shape) if v0 is None else v0, backend), backend
+    if v0 is not None:
+        return policy_iteration(problem, opts, v0, backend), backend
+    v0 = np.zeros(grid.shape)
     if opts.nested:
         coarse = grid.coarsened()
         if coarse is not None and coarse.n >= 8:
@@ -576,7 +579,8 @@ def _peak_memory_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def solve(density=1, *, n: int = 80, dim: int | None = None, method: str = "newton", **options) -> GridResult:
+def solve(density=1, *, n: int = 80, dim: int | None = None, method: str = "newton",
+          initial_potential: np.ndarray | None = None, **options) -> GridResult:
     r"""Generate the optimal-transport grid that equidistributes ``density``.
 
     Solves :math:`\det D^2u\;\rho'(\nabla u) = 1` (2.5) with
@@ -595,6 +599,10 @@ def solve(density=1, *, n: int = 80, dim: int | None = None, method: str = "newt
         2 or 3; defaults to the example's dimension, else 2.
     method : str
         ``"newton"`` (default), ``"policy"`` or ``"thesis"``.
+    initial_potential : ndarray, shape ``(n+1,)*dim``, optional
+        Start from this potential :math:`u` (for instance ``potential`` of a
+        saved ``grid.npz``, to resume or to follow a slowly changing density)
+        instead of :math:`\tfrac12|x|^2` and the coarse-to-fine start.
     **options
         Keyword options of the method (:class:`NewtonOptions`,
         :class:`ThesisOptions`).
@@ -614,6 +622,15 @@ def solve(density=1, *, n: int = 80, dim: int | None = None, method: str = "newt
             dim = 2
     grid = Grid(n, dim)
     opts = make_options(method, options, grid.n)
+    v0 = None
+    if initial_potential is not None:
+        u0 = np.asarray(initial_potential, dtype=float)
+        if u0.shape != grid.shape:
+            raise InputError(f"initial_potential has shape {u0.shape}, expected {grid.shape} for n={grid.n}, "
+                             f"dim={grid.dim}")
+        if not np.all(np.isfinite(u0)):
+            raise InputError("initial_potential contains non-finite values")
+        v0 = u0 - grid.quadratic()
     dens = as_density(density, dim)
     dens.validate_on(grid.points, " (a grid vertex)")
     dens.validate_on(grid.cell_centres, " (a cell centre)")
@@ -631,7 +648,7 @@ def solve(density=1, *, n: int = 80, dim: int | None = None, method: str = "newt
     timer = Timer()
     coarse_history: list = []
     t0 = time.perf_counter()
-    out, backend = _run(grid, unit, method, opts, timer, coarse_history)
+    out, backend = _run(grid, unit, method, opts, timer, coarse_history, v0=v0)
     wall = time.perf_counter() - t0
     st = out.state
     v = st.v - float(np.sum(st.v * grid.trapezoid_weights()))
