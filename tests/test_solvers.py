@@ -43,18 +43,24 @@ def _boundary_exact(vertices):
 # (a), (b) second-order convergence to the exact optimal maps
 # ---------------------------------------------------------------------------
 
+def _solve_exact(em, n):
+    """Solve the exact-map case on ``n`` cells, check the grid is valid, return (result, max vertex error)."""
+    t = time.perf_counter()
+    r = mkgrid.solve(em.density, n=n)
+    TIMINGS[(f"{em.dim}d", n)] = time.perf_counter() - t
+    assert r.converged, r.message
+    assert r.diagnostics.tangled_cells == 0
+    assert _boundary_exact(r.vertices)
+    return r, _max_error(r, em)
+
+
 def test_exact_map_2d_second_order():
     em = exact_map(2)
     ns, errors = [], []
     for n in (16, 32, 64, 128):
-        t = time.perf_counter()
-        r = mkgrid.solve(em.density, n=n)
-        TIMINGS[("2d", n)] = time.perf_counter() - t
-        assert r.converged, r.message
-        assert r.diagnostics.tangled_cells == 0
-        assert _boundary_exact(r.vertices)
+        r, err = _solve_exact(em, n)
         ns.append(n)
-        errors.append(_max_error(r, em))
+        errors.append(err)
         if TIMINGS[("2d", n)] > 20:  # keep the suite fast on slow machines
             break
     print("2-D exact map: max vertex errors", dict(zip(ns, errors)), "order", _fitted_order(ns, errors))
@@ -71,13 +77,8 @@ def test_exact_map_3d_second_order():
     em = exact_map(3)
     ns, errors = (16, 32), []
     for n in ns:
-        t = time.perf_counter()
-        r = mkgrid.solve(em.density, n=n)
-        TIMINGS[("3d", n)] = time.perf_counter() - t
-        assert r.converged, r.message
-        assert r.diagnostics.tangled_cells == 0
-        assert _boundary_exact(r.vertices)
-        errors.append(_max_error(r, em))
+        r, err = _solve_exact(em, n)
+        errors.append(err)
     print("3-D exact map: max vertex errors", dict(zip(ns, errors)), "order", _fitted_order(ns, errors),
           "times", {k: round(v, 2) for k, v in TIMINGS.items() if k[0] == "3d"})
     assert _fitted_order(ns, errors) >= 1.8

@@ -52,6 +52,7 @@ from itertools import product
 import numpy as np
 
 from ._optional import available, require
+from .stencils import hessian
 
 __all__ = [
     "optimal_value",
@@ -310,8 +311,6 @@ def optimal_controls(diag, cross_plus, cross_minus, f, *, sign_tol: float = 1e-1
     -------
     ControlField
     """
-    from .stencils import hessian
-
     if backend not in ("auto", "numpy", "numba"):
         raise ValueError(f"backend must be 'auto', 'numpy' or 'numba', got {backend!r}")
     if backend == "numba" or (backend == "auto" and available("numba")):

@@ -107,8 +107,8 @@ class Grid:
         return w
 
     def coarsened(self) -> Grid | None:
-        """The grid with half as many cells, or ``None`` if ``n`` is odd or small."""
-        if self.n % 2 or self.n < 8:
+        """The grid with half as many cells, or ``None`` if ``n`` is odd or below 16 (coarse-to-fine stops there)."""
+        if self.n % 2 or self.n < 16:
             return None
         return Grid(self.n // 2, self.dim)
 

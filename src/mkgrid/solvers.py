@@ -566,7 +566,7 @@ def _run(grid: Grid, density: Density, method: str, opts, timer: Timer, coarse_h
     v0 = np.zeros(grid.shape)
     if opts.nested:
         coarse = grid.coarsened()
-        if coarse is not None and coarse.n >= 8:
+        if coarse is not None:
             out, _ = _run(coarse, density, method, opts, timer, coarse_history, level + 1)
             coarse_history.extend(out.history)
             v0 = refine_cubic(out.state.v)
