@@ -106,7 +106,7 @@ def test_hybrid_drift_apply_equals_assemble_and_keeps_m_matrix_signs(dim):
 
 def test_shifted_null_space_step_matches_exact_pinned_step():
     """The multigrid variant of the Newton step agrees with the exact bordered solve."""
-    from mkgrid.solvers import NewtonOptions, Problem, _null_space_step
+    from mkgrid.solvers.newton import NewtonOptions, Problem, _null_space_step
 
     res = mkgrid.solve(1, n=16, tol=1e-3)
     g = res.grid

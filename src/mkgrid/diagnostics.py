@@ -14,6 +14,14 @@ r"""Grid-quality diagnostics of Section 4.1.
 * Target Jacobian (4.4): :math:`\mathbf J' = \rho(x)/\rho'(x')` at the cell
   centre, with :math:`x'` the mean of the cell's deformed vertices and
   :math:`\rho'` the unit-mass density.
+* Tangling: a cell is tangled when the Jacobian determinant of any of its
+  :math:`2^d` corners (the edge vectors from that corner, oriented along the
+  axes) is not positive -- a quadrilateral or hexahedron is valid, and so
+  are the triangles or tetrahedra it is split into, only if every corner is
+  positively oriented.  The edge-mean :math:`\mathbf J_{num}` can stay
+  positive on a bow-tie cell, so it is not used for this test.
+* Vertices outside the box: any coordinate below 0 or above 1 (by more than
+  ``1e-12``).
 * Equidistribution error (4.5): :math:`\left(\sum_{\text{cells}}
   |\mathbf J_{num} - \mathbf J'|^2 h^d\right)^{1/n}`, with its :math:`1/n`
   power as printed.
@@ -26,8 +34,8 @@ from itertools import product
 
 import numpy as np
 
-__all__ = ["Diagnostics", "cell_jacobian", "cell_centres", "global_displacement",
-           "equidistribution_error", "diagnose"]
+__all__ = ["Diagnostics", "cell_jacobian", "corner_jacobians", "cell_centres", "global_displacement",
+           "equidistribution_error", "outside_vertices", "diagnose"]
 
 
 def _edge_mean(vertices: np.ndarray, b: int) -> np.ndarray:
@@ -59,6 +67,45 @@ def cell_jacobian(vertices: np.ndarray) -> np.ndarray:
     n = vertices.shape[0] - 1
     J = np.stack([_edge_mean(vertices, b) * n for b in range(d)], axis=-1)  # [..., a, b]
     return np.linalg.det(J)
+
+
+def corner_jacobians(vertices: np.ndarray) -> np.ndarray:
+    r"""Jacobian determinants at the :math:`2^d` corners of every cell.
+
+    At corner :math:`c \in \{0,1\}^d` of a cell the edge vectors to the
+    :math:`d` neighbouring corners, each oriented along :math:`+x_k`
+    (:math:`e_k = (1-2c_k)(x'_{c \oplus e_k} - x'_c)`), form a matrix whose
+    determinant, divided by :math:`h^d`, is positive for a positively
+    oriented corner (1 for the identity map).
+
+    Parameters
+    ----------
+    vertices : ndarray, shape ``(N+1,)*d + (d,)``
+
+    Returns
+    -------
+    ndarray, shape ``(2**d,) + (N,)*d``
+    """
+    d = vertices.shape[-1]
+    n = vertices.shape[0] - 1
+    out = []
+    for corner in product((0, 1), repeat=d):
+        base = tuple(slice(c, vertices.shape[k] - 1 + c) for k, c in enumerate(corner))
+        p0 = vertices[base]
+        edges = []
+        for k in range(d):
+            other = list(corner)
+            other[k] = 1 - other[k]
+            sl = tuple(slice(c, vertices.shape[j] - 1 + c) for j, c in enumerate(other))
+            edges.append((1 - 2 * corner[k]) * (vertices[sl] - p0) * n)
+        out.append(np.linalg.det(np.stack(edges, axis=-1)))
+    return np.stack(out)
+
+
+def outside_vertices(vertices: np.ndarray, tol: float = 1e-12) -> int:
+    """Number of vertices with a coordinate outside ``[0, 1]`` (by more than ``tol``) or not finite."""
+    inside = np.all((vertices >= -tol) & (vertices <= 1.0 + tol), axis=-1)
+    return int(np.sum(~inside))
 
 
 def cell_centres(vertices: np.ndarray) -> np.ndarray:
@@ -96,6 +143,8 @@ class Diagnostics:
     max_jacobian: float
     max_jacobian_error: float
     tangled_cells: int
+    min_corner_jacobian: float
+    outside_vertices: int
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -114,6 +163,7 @@ def diagnose(vertices: np.ndarray, reference: np.ndarray, density) -> tuple[Diag
     """
     d = vertices.shape[-1]
     J = cell_jacobian(vertices)
+    corners = corner_jacobians(vertices).min(axis=0)
     centres = np.clip(cell_centres(vertices), 0.0, 1.0)
     target = 1.0 / density(centres)
     disp = global_displacement(vertices, reference)
@@ -124,6 +174,8 @@ def diagnose(vertices: np.ndarray, reference: np.ndarray, density) -> tuple[Diag
         min_jacobian=float(J.min()),
         max_jacobian=float(J.max()),
         max_jacobian_error=float(np.max(np.abs(J - target))),
-        tangled_cells=int(np.sum(J <= 0)),
+        tangled_cells=int(np.sum(~(corners > 0))),
+        min_corner_jacobian=float(corners.min()),
+        outside_vertices=outside_vertices(vertices),
     )
     return diag, J, target

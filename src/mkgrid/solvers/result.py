@@ -1,0 +1,140 @@
+"""What a solve returns: the per-iteration record and the result object."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from ..controls import thesis_angles
+from ..density import Density
+from ..diagnostics import Diagnostics
+from ..grid import Grid
+from .problem import State
+from .status import Status
+
+__all__ = ["IterationRecord", "GridResult", "Outcome"]
+
+
+@dataclass
+class IterationRecord:
+    r"""One iteration: residual :math:`\|\mathbf R\|` (RMS; for ``newton``/``policy`` of
+    :math:`\mu-\kappa`), its maximum, :math:`\|\mathbf U^{(m+1)}-\mathbf U^{(m)}\|`,
+    and solver-specific numbers."""
+
+    iteration: int
+    residual: float
+    residual_max: float
+    step: float = float("nan")
+    lam: float = float("nan")
+    kappa: float = float("nan")
+    step_length: float = float("nan")
+    function_evaluations: int = 0
+    grid_n: int = 0
+
+
+@dataclass
+class GridResult:
+    """Everything a solve produced.
+
+    Attributes
+    ----------
+    vertices : ndarray, shape ``(N+1,)*d + (d,)``
+        The new grid :math:`x' = \\nabla_h u`.
+    potential : ndarray, shape ``(N+1,)*d``
+        :math:`u = \\tfrac12|x|^2 + v`, with :math:`\\int v = 0`.
+    controls : ndarray, shape ``(N+1,)*d + (d, d)``
+        The optimal control matrices :math:`A` at the last iterate.
+    converged, status, message
+        Whether and why the solver stopped.
+    history : list of IterationRecord
+        Per iteration on the finest grid (coarse levels in ``coarse_history``).
+    timings : dict
+        Seconds spent in ``controls``, ``assembly``, ``setup`` and ``solve``
+        (linear solves), ``normalisation`` (mass quadrature) and ``startup``
+        (loading compiled kernels), neither part of ``wall_time`` (the solve).
+    """
+
+    n: int
+    dim: int
+    method: str
+    options: object
+    density: Density
+    vertices: np.ndarray
+    potential: np.ndarray
+    controls: np.ndarray
+    value: np.ndarray
+    kappa: float
+    converged: bool
+    status: str
+    message: str
+    iterations: int
+    function_evaluations: int
+    history: list
+    coarse_history: list
+    diagnostics: Diagnostics
+    jacobian: np.ndarray
+    target_jacobian: np.ndarray
+    nonmonotone_points: int
+    constrained_points: int
+    mass_scale: float
+    mass_error_estimate: float
+    timings: dict
+    linear_solver: str
+    linear_iterations: int
+    peak_memory_mib: float
+
+    @property
+    def grid(self) -> Grid:
+        return Grid(self.n, self.dim)
+
+    @property
+    def exit_code(self) -> int:
+        """The command line's exit status for this result (:data:`~mkgrid.solvers.status.EXIT_CODES`)."""
+        return Status(self.status).exit_code
+
+    @property
+    def error(self) -> float:
+        return self.diagnostics.error
+
+    def thesis_controls(self):
+        """The controls in the thesis's parametrisation (3.1)-(3.5)."""
+        return thesis_angles(self.controls)
+
+    def report(self) -> dict:
+        """The JSON-serialisable summary written to ``report.json``."""
+        d = self.diagnostics
+        return {
+            "n": self.n, "dim": self.dim, "method": self.method, "density": self.density.name,
+            "converged": bool(self.converged), "status": str(self.status), "exit_code": self.exit_code,
+            "message": self.message,
+            "error": d.error, "displacement": d.displacement_root, "displacement_d": d.displacement,
+            "min_jacobian": d.min_jacobian, "max_jacobian": d.max_jacobian,
+            "max_jacobian_error": d.max_jacobian_error, "tangled_cells": d.tangled_cells,
+            "min_corner_jacobian": d.min_corner_jacobian, "outside_vertices": d.outside_vertices,
+            "iterations": self.iterations, "function_evaluations": self.function_evaluations,
+            "wall_time_s": self.timings["wall_time"],
+            "timings_s": {k: v for k, v in self.timings.items()},
+            "nonmonotone_points": self.nonmonotone_points, "constrained_points": self.constrained_points,
+            "kappa": self.kappa, "final_residual": self.history[-1].residual_max if self.history else None,
+            "mass_scale": self.mass_scale, "mass_relative_error_estimate": self.mass_error_estimate,
+            "linear_solver": self.linear_solver, "linear_iterations": self.linear_iterations,
+            "peak_memory_mib": self.peak_memory_mib,
+            "options": {f.name: getattr(self.options, f.name) for f in fields(self.options)},
+        }
+
+
+# ---------------------------------------------------------------------------
+# the iterations
+# ---------------------------------------------------------------------------
+
+@dataclass
+class Outcome:
+    state: State
+    kappa: float
+    converged: bool
+    status: str
+    message: str
+    iterations: int
+    fevals: int
+    history: list = field(default_factory=list)
