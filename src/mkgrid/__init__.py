@@ -17,4 +17,5 @@ from .solvers import EXIT_CODES, METHODS, GridResult, NewtonOptions, Status, The
 __version__ = "0.1.0"
 
 __all__ = ["solve", "GridResult", "NewtonOptions", "ThesisOptions", "METHODS", "Status", "EXIT_CODES",
-           "Density", "Grid", "example", "EXAMPLES", "exact_map", "InputError", "MassQuadratureWarning", "ConvergenceWarning"]
+           "Density", "Grid", "example", "EXAMPLES", "exact_map", "InputError", "MassQuadratureWarning",
+           "ConvergenceWarning"]
