@@ -76,6 +76,33 @@ def test_equidistribution_error_hand_examples():
     assert equidistribution_error(J, J) == 0.0
 
 
+def _tangled_by_triangles(X):
+    """Cells with a non-positive corner triangle (p_c, next along x, next along y), counted by the shoelace rule."""
+    n = X.shape[0] - 1
+    count = 0
+    for i in range(n):
+        for j in range(n):
+            quad = [X[i, j], X[i + 1, j], X[i + 1, j + 1], X[i, j + 1]]  # counter-clockwise in the reference
+            bad = False
+            for c in range(4):
+                a, b, p = quad[c - 1], quad[c], quad[(c + 1) % 4]
+                area = (p[0] - b[0]) * (a[1] - b[1]) - (p[1] - b[1]) * (a[0] - b[0])
+                bad |= area <= 0
+            count += bad
+    return count
+
+
+def test_bow_tie_cell_is_tangled_although_its_mean_jacobian_is_positive():
+    ref = np.stack(np.meshgrid([0.0, 1.0], [0.0, 1.0], indexing="ij"), axis=-1)  # one unit cell
+    X = ref.copy()
+    X[1, 1] = (0.2, 0.3)  # the corner (1, 1) pulled inside: a non-convex (dart) quadrilateral
+    d, J, _ = diagnose(X, ref, Density(lambda x, y: 1.0 + 0 * x, 2))
+    assert J[0, 0] > 0
+    assert d.tangled_cells == 1 == _tangled_by_triangles(X)
+    X[1, 1] = (1.5, 1.2)
+    assert diagnose(X, ref, Density(lambda x, y: 1.0 + 0 * x, 2))[0].outside_vertices == 1
+
+
 def test_diagnose_identity_and_tangled():
     g = Grid(4, 2)
     unit = Density(lambda x, y: 1.0 + 0 * x, 2)
@@ -90,8 +117,10 @@ def test_diagnose_identity_and_tangled():
     X = g.points.copy()
     X[1, 1], X[2, 2] = g.points[2, 2].copy(), g.points[1, 1].copy()
     d2, J2, _ = diagnose(X, g.points, unit)
-    assert d2.tangled_cells == int(np.sum(J2 <= 0)) > 0
-    assert d2.min_jacobian < 0
+    assert d2.tangled_cells == _tangled_by_triangles(X) > 0
+    assert d2.tangled_cells >= int(np.sum(J2 <= 0))
+    assert d2.min_jacobian < 0 and d2.min_corner_jacobian < 0
+    assert d2.outside_vertices == 0
     assert d2.displacement == pytest.approx(2 * 2 * (0.25**2) * (1 / 16))
     assert d2.displacement_root == pytest.approx(np.sqrt(d2.displacement))
 
