@@ -1,8 +1,13 @@
 """Tests of the command line, run in-process through mkgrid.cli.main."""
 
+import dataclasses
+import errno
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -76,14 +81,35 @@ def test_solve_tol_and_method_are_passed(capsys, tmp_path):
     assert rep["method"] == "policy" and rep["options"]["tol"] == 1e-6
 
 
-def test_no_convergence_exit_2_still_writes(capsys, tmp_path):
-    code, out, err = _run(capsys, "solve", "--n", "12", "--maxiter", "1", "--out", str(tmp_path), "--no-plots")
-    assert code == 2
+def test_no_convergence_exit_code_still_writes(capsys, tmp_path):
+    code, out, err = _run(capsys, "solve", "--n", "12", "--maxiter", "1", "--tol", "1e-13", "--out", str(tmp_path),
+                          "--no-plots")
+    assert code == 4  # max_iterations
     assert "converged: NO" in out
-    lines = err.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("mkgrid: warning: the solver did not converge: no convergence")
-    assert json.loads((tmp_path / "report.json").read_text())["converged"] is False
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert rep["converged"] is False and rep["status"] == "max_iterations" and rep["exit_code"] == 4
+    assert err == f"mkgrid: warning: not converged, status max_iterations (exit 4): {rep['message']}\n"
+    assert "no convergence in maxiter = 1 iterations" in rep["message"]
     assert (tmp_path / "grid.vtk").exists()
+
+
+# the exit codes of the issue, written out here rather than read from mkgrid.EXIT_CODES
+_EXIT = {"converged": 0, "max_iterations": 4, "stagnated": 5, "diverged": 6, "linear_solver_failed": 7,
+         "line_search_failed": 8, "tangled": 9, "left_box": 10}
+
+
+@pytest.mark.parametrize("status", sorted(_EXIT))
+def test_exit_code_per_status(status, monkeypatch, capsys, tmp_path, result2):
+    fake = dataclasses.replace(result2, status=mkgrid.Status(status), converged=status == "converged",
+                               message=f"stopped: {status}")
+    monkeypatch.setattr(mkgrid, "solve", lambda *a, **k: fake)
+    code, out, err = _run(capsys, "solve", "--n", "12", "--out", str(tmp_path), "--no-plots", "--quiet")
+    assert code == _EXIT[status]
+    if status == "converged":
+        assert err == ""
+    else:
+        assert err == f"mkgrid: warning: not converged, status {status} (exit {code}): stopped: {status}\n"
+    assert json.loads((tmp_path / "report.json").read_text())["status"] == status
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -184,3 +210,302 @@ def test_verbose_logs_to_stderr_and_cleans_up(capsys, tmp_path):
     assert code == 0
     assert f"mkgrid: INFO: wrote {tmp_path / 'grid.vtk'}" in err
     assert (list(logger.handlers), logger.level) == before
+
+
+@pytest.mark.parametrize("argv", [["--density", "-x+2"], ["--density=-x+2"], ["--n", "8", "--density", "-x+2"],
+                                  ["--density", "-(x*y) + 2", "--dim", "3"]])
+def test_density_starting_with_minus(argv, capsys, tmp_path):
+    code, out, err = _run(capsys, "solve", *argv, "--n", "6", "--out", str(tmp_path), "--no-plots")
+    assert code == 0, err
+    expr = argv[argv.index("--density") + 1] if "--density" in argv else argv[0].split("=", 1)[1]
+    assert f"density {expr!r}" in out
+    assert json.loads((tmp_path / "report.json").read_text())["density"] == expr
+
+
+def test_density_missing_value_is_still_a_usage_error(capsys):
+    code, out, err = _run(capsys, "solve", "--density", "--n", "8")
+    assert code == 2 and out == ""
+    assert err == "mkgrid: error: argument --density: expected one argument\n"
+
+
+def test_too_large_grid_refused_at_once(capsys, monkeypatch, tmp_path):
+    monkeypatch.setenv("MKGRID_MEMORY_LIMIT", "8G")
+    t0 = time.perf_counter()
+    code, out, err = _run(capsys, "solve", "--n", "600", "--dim", "3", "--density", "1", "--out", str(tmp_path / "o"))
+    elapsed = time.perf_counter() - t0
+    assert code == 1 and out == "" and err.count("\n") == 1
+    assert err.startswith("mkgrid: error: n=600 in 3-D needs about ")
+    assert "GiB of memory; 8.0 GiB are allowed by MKGRID_MEMORY_LIMIT: use n <= " in err
+    assert elapsed < 1.0
+    assert not (tmp_path / "o").exists()
+
+
+def test_too_large_grid_refused_by_python_dash_m(tmp_path):
+    env = {**os.environ, "MKGRID_MEMORY_LIMIT": "8G"}
+    proc = subprocess.run([sys.executable, "-m", "mkgrid", "solve", "--n", "600", "--dim", "3"], capture_output=True,
+                          text=True, cwd=tmp_path, timeout=120, env=env)
+    assert proc.returncode == 1 and proc.stdout == ""
+    assert proc.stderr.startswith("mkgrid: error: n=600 in 3-D needs about ") and proc.stderr.count("\n") == 1
+    assert list(tmp_path.iterdir()) == []
+
+
+def _forbid_solve(monkeypatch):
+    def solve(*a, **k):
+        raise AssertionError("the solve must not start")
+
+    monkeypatch.setattr(mkgrid, "solve", solve)
+
+
+def test_out_is_a_file(capsys, monkeypatch, tmp_path):
+    _forbid_solve(monkeypatch)
+    (tmp_path / "f").write_text("mine")
+    code, out, err = _run(capsys, "solve", "--n", "8", "--out", str(tmp_path / "f"))
+    assert code == 1 and out == ""
+    assert err == f"mkgrid: error: --out {str(tmp_path / 'f')!r} is a file, not a folder: name a folder for the " \
+                  "output files\n"
+    assert (tmp_path / "f").read_text() == "mine"
+
+
+def test_out_below_a_file(capsys, monkeypatch, tmp_path):
+    _forbid_solve(monkeypatch)
+    (tmp_path / "f").write_text("mine")
+    code, _, err = _run(capsys, "solve", "--out", str(tmp_path / "f" / "sub"))
+    assert code == 1 and err.startswith(f"mkgrid: error: --out {str(tmp_path / 'f' / 'sub')!r} is not a writable "
+                                        "folder: ") and err.count("\n") == 1
+
+
+def test_out_not_writable_probe(capsys, monkeypatch, tmp_path):
+    _forbid_solve(monkeypatch)
+
+    def mkstemp(*a, **k):
+        raise PermissionError(errno.EACCES, "Permission denied")
+
+    monkeypatch.setattr(cli.tempfile, "mkstemp", mkstemp)
+    code, out, err = _run(capsys, "solve", "--out", str(tmp_path / "a" / "b"))
+    assert code == 1 and out == ""
+    assert err == f"mkgrid: error: --out {str(tmp_path / 'a' / 'b')!r} is not a writable folder: Permission denied\n"
+    assert list(tmp_path.iterdir()) == []  # the folders it created are gone again
+
+
+@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() == 0, reason="root may write anywhere")
+def test_out_read_only_folder(capsys, monkeypatch, tmp_path):
+    _forbid_solve(monkeypatch)
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        code, _, err = _run(capsys, "solve", "--out", str(ro))
+    finally:
+        ro.chmod(0o700)
+    assert code == 1 and err == f"mkgrid: error: --out {str(ro)!r} is not a writable folder: Permission denied\n"
+
+
+def test_out_created_with_parents_and_probe_removed(capsys, tmp_path):
+    out = tmp_path / "a" / "b" / "c"
+    code, _, err = _run(capsys, "solve", "--n", "8", "--out", str(out), "--no-plots", "--quiet")
+    assert code == 0, err
+    assert sorted(os.listdir(out)) == ["grid.npz", "grid.vtk", "report.json"]
+
+
+def test_bad_input_removes_only_folders_it_created(capsys, tmp_path):
+    (tmp_path / "a").mkdir()
+    code, _, _ = _run(capsys, "solve", "--n", "1", "--out", str(tmp_path / "a" / "b" / "c"))
+    assert code == 1 and list(tmp_path.iterdir()) == [tmp_path / "a"] and list((tmp_path / "a").iterdir()) == []
+
+
+def test_rerun_replaces_earlier_outputs(capsys, tmp_path):
+    code, _, _ = _run(capsys, "solve", "--n", "8", "--out", str(tmp_path), "--quiet")
+    assert code == 0 and all((tmp_path / p).exists() for p in PNGS)
+    first = json.loads((tmp_path / "report.json").read_text())["run_id"]
+    (tmp_path / "notes.txt").write_text("mine")
+    (tmp_path / "other.png").write_text("mine")
+    code, _, _ = _run(capsys, "solve", "--n", "6", "--out", str(tmp_path), "--quiet", "--no-plots")
+    assert code == 0
+    assert sorted(os.listdir(tmp_path)) == ["grid.npz", "grid.vtk", "notes.txt", "other.png", "report.json"]
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert rep["n"] == 6 and rep["run_id"] != first and load_npz(tmp_path / "grid.npz")["run_id"] == rep["run_id"]
+
+
+def test_full_disk_one_line_exit_1_nothing_left(capsys, monkeypatch, tmp_path):
+    from mkgrid import io
+
+    (tmp_path / "report.json").write_text("{}")  # an earlier run's
+    (tmp_path / "notes.txt").write_text("mine")
+    calls = []
+    real = io._write_values
+
+    def write_values(*a, **k):
+        calls.append(1)
+        if len(calls) >= 3:  # the disk is full from the third block of values on
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(*a, **k)
+
+    monkeypatch.setattr(io, "_write_values", write_values)
+    code, out, err = _run(capsys, "solve", "--n", "8", "--out", str(tmp_path))
+    assert code == 1 and out == ""
+    assert err == f"mkgrid: error: cannot write the output files in {str(tmp_path)!r}: No space left on device\n"
+    assert os.listdir(tmp_path) == ["notes.txt"]
+    code, _, err = _run(capsys, "solve", "--n", "8", "--out", str(tmp_path / "new"), "--no-plots")
+    assert code == 1 and "No space left on device" in err and not (tmp_path / "new").exists()
+
+
+def _send_during(monkeypatch, target, name, signum):
+    """Make ``target.name`` send ``signum`` to this process and then go on (as a real signal would arrive)."""
+    real = getattr(target, name)
+
+    def wrapped(*a, **k):
+        os.kill(os.getpid(), signum)
+        time.sleep(1)  # the handler raises before this ends
+        return real(*a, **k)
+
+    monkeypatch.setattr(target, name, wrapped)
+
+
+@pytest.mark.parametrize("signame, code", [("SIGINT", 130), ("SIGTERM", 143)])
+def test_signal_during_solve_in_process(signame, code, capsys, monkeypatch, tmp_path):
+    signum = getattr(signal, signame)
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    _send_during(monkeypatch, mkgrid, "solve", signum)
+    got, out, err = _run(capsys, "solve", "--n", "8", "--out", str(tmp_path / "o"))
+    assert got == code and out == "" and err == f"mkgrid: interrupted by {signame}\n"
+    assert not (tmp_path / "o").exists()
+    assert {s: signal.getsignal(s) for s in before} == before
+
+
+def test_signal_while_writing_leaves_no_partial_file(capsys, monkeypatch, tmp_path):
+    from mkgrid import io
+
+    _run(capsys, "solve", "--n", "8", "--out", str(tmp_path), "--no-plots", "--quiet")  # an earlier run
+    (tmp_path / "notes.txt").write_text("mine")
+    _send_during(monkeypatch, io, "_write_values", signal.SIGINT)
+    code, _, err = _run(capsys, "solve", "--n", "8", "--out", str(tmp_path), "--no-plots")
+    assert code == 130 and err == "mkgrid: interrupted by SIGINT\n"
+    assert os.listdir(tmp_path) == ["notes.txt"]
+
+
+def test_signal_lost_in_a_callback_still_ends_the_run(capsys, monkeypatch, tmp_path, result2):
+    """A signal whose exception Python discards (here in a __del__) ends the run when the solve returns."""
+
+    class Swallower:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGTERM)
+            for _ in range(10**6):  # the handler runs and raises in here; Python reports it as unraisable
+                pass
+
+    def solve(*a, **k):
+        Swallower()
+        return result2
+
+    monkeypatch.setattr(mkgrid, "solve", solve)
+    code, out, err = _run(capsys, "solve", "--n", "12", "--out", str(tmp_path / "o"), "--no-plots")
+    assert code == 143 and out == "" and err == "mkgrid: interrupted by SIGTERM\n"
+    assert not (tmp_path / "o").exists()
+
+
+def _kill_swallowed(signum):
+    try:
+        os.kill(os.getpid(), signum)
+        time.sleep(1)
+    except BaseException:  # as Numba's compiled code may, when a handler runs inside its callbacks
+        pass
+
+
+def test_signal_swallowed_silently_still_ends_the_run(capsys, monkeypatch, tmp_path, result2):
+    def solve(*a, **k):
+        _kill_swallowed(signal.SIGINT)
+        return result2
+
+    monkeypatch.setattr(mkgrid, "solve", solve)
+    code, out, err = _run(capsys, "solve", "--n", "12", "--out", str(tmp_path / "o"))
+    assert code == 130 and out == "" and err == "mkgrid: interrupted by SIGINT\n"
+    assert not (tmp_path / "o").exists()
+
+
+def test_signal_wrapped_by_compiled_code(capsys, monkeypatch, tmp_path):
+    """Numba's dispatcher turns the handler's exception into a SystemError caused by it."""
+
+    def solve(*a, **k):
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(1)
+        except BaseException as e:
+            raise SystemError("CPUDispatcher(<function f>) returned a result with an exception set") from e
+
+    monkeypatch.setattr(mkgrid, "solve", solve)
+    code, _, err = _run(capsys, "solve", "--n", "12", "--out", str(tmp_path / "o"))
+    assert code == 143 and err == "mkgrid: interrupted by SIGTERM\n"
+
+
+def test_keyboard_interrupt_is_sigint(capsys, monkeypatch, tmp_path):
+    def solve(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(mkgrid, "solve", solve)
+    code, _, err = _run(capsys, "solve", "--n", "12", "--out", str(tmp_path / "o"))
+    assert code == 130 and err == "mkgrid: interrupted by SIGINT\n"
+
+
+def test_other_errors_are_not_taken_for_interrupts(monkeypatch, tmp_path):
+    def solve(*a, **k):
+        raise RuntimeError("a bug")
+
+    monkeypatch.setattr(mkgrid, "solve", solve)
+    with pytest.raises(RuntimeError, match="a bug"):
+        cli.main(["solve", "--out", str(tmp_path / "o")])
+    assert not (tmp_path / "o").exists()
+
+
+def test_signal_guard_ignores_quick_repeats(monkeypatch):
+    guard = cli._SignalGuard()
+    with pytest.raises(cli._Interrupted):
+        guard.handler(signal.SIGINT, None)
+    guard.handler(signal.SIGINT, None)  # during the cleanup the first one set off: ignored
+    monkeypatch.setattr(guard, "REARM_S", 0.0)
+    time.sleep(0.01)
+    with pytest.raises(cli._Interrupted):  # the first was swallowed somewhere: raise again
+        guard.handler(signal.SIGTERM, None)
+    assert guard.signum == signal.SIGTERM
+
+
+def test_signal_handlers_not_installed_over_ignored(monkeypatch, capsys, tmp_path):
+    seen = {}
+
+    def solve(*a, **k):
+        seen["int"] = signal.getsignal(signal.SIGINT)
+        raise mkgrid.InputError("stop here")
+
+    monkeypatch.setattr(mkgrid, "solve", solve)
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        code, _, _ = _run(capsys, "solve", "--out", str(tmp_path / "o"))
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, old)
+    assert code == 1 and seen["int"] is signal.SIG_IGN
+
+
+def _default_signals():
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
+@pytest.mark.parametrize("signame, code", [("SIGINT", 130), ("SIGTERM", 143)])
+def test_signal_subprocess(signame, code, tmp_path):
+    """A real ``python -m mkgrid solve`` interrupted about 1.5 s into its run."""
+    out = tmp_path / "new" / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "mkgrid", "solve", "--n", "1024", "--out", str(out), "--no-plots"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=_default_signals)
+    try:
+        deadline = time.monotonic() + 60
+        while not out.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)  # the folder appears once main runs, with its handlers installed
+        time.sleep(1.5)
+        proc.send_signal(getattr(signal, signame))
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == code, stderr
+    assert stderr == f"mkgrid: interrupted by {signame}\n" and stdout == ""
+    left = os.listdir(out) if out.exists() else []
+    assert "report.json" not in left and not [n for n in left if n.startswith(".") or n.endswith(".tmp")], left

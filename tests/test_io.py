@@ -1,14 +1,30 @@
 """Tests of mkgrid.io: npz archives, report.json and the VTK structured grid."""
 
+import errno
 import json
 import math
+import os
+import re
+from pathlib import Path
 
 import meshio
 import numpy as np
 import pytest
 
+from mkgrid import io
 from mkgrid.diagnostics import cell_centres
-from mkgrid.io import json_safe, load_npz, save_npz, save_report, save_vtk, vtk_order
+from mkgrid.io import (
+    OUTPUT_FILES,
+    PICTURES,
+    atomic_path,
+    json_safe,
+    load_npz,
+    save_npz,
+    save_report,
+    save_vtk,
+    vtk_order,
+    write_outputs,
+)
 
 
 def _reject_nan(token):
@@ -144,3 +160,140 @@ def test_vtk_binary_equals_ascii(which, request, tmp_path):
     d = r.dim
     pts = mb.points.reshape((r.n + 1,) * d + (3,)).transpose(tuple(range(d - 1, -1, -1)) + (d,))
     np.testing.assert_allclose(pts[..., :d], r.vertices, rtol=0, atol=0)
+
+
+def _leftovers(folder):
+    """Temporary files or folders of an unfinished write."""
+    return [p.name for p in folder.iterdir() if p.name.startswith(".") or p.name.endswith(".tmp")]
+
+
+def test_npz_and_report_carry_the_run_id(result2, tmp_path):
+    save_npz(result2, tmp_path / "grid.npz", run_id="0123abcd")
+    save_report(result2, tmp_path / "report.json", run_id="0123abcd")
+    data = load_npz(tmp_path / "grid.npz")
+    assert data["run_id"] == "0123abcd" and type(data["run_id"]) is str
+    assert json.loads((tmp_path / "report.json").read_text())["run_id"] == "0123abcd"
+    save_report(result2, tmp_path / "plain.json")
+    assert "run_id" not in json.loads((tmp_path / "plain.json").read_text())
+
+
+def test_atomic_path_replaces_only_on_success(tmp_path):
+    target = tmp_path / "f.txt"
+    target.write_text("old")
+    with pytest.raises(OSError), atomic_path(target) as tmp:
+        tmp.write_text("half")
+        raise OSError(errno.ENOSPC, "No space left on device")
+    assert target.read_text() == "old" and _leftovers(tmp_path) == []
+    with atomic_path(target) as tmp:
+        assert tmp.parent == tmp_path and tmp.name.startswith(".f.txt.") and tmp.name.endswith(".tmp")
+        tmp.write_text("new")
+        assert target.read_text() == "old"
+    assert target.read_text() == "new" and sorted(os.listdir(tmp_path)) == ["f.txt"]
+
+
+def test_atomic_files_have_ordinary_permissions(result2, tmp_path):
+    umask = os.umask(0o022)
+    os.umask(umask)
+    for path in (save_npz(result2, tmp_path / "grid.npz"), save_vtk(result2, tmp_path / "grid.vtk")):
+        assert path.stat().st_mode & 0o777 == 0o666 & ~umask
+
+
+def test_full_disk_in_vtk_leaves_no_file(result2, tmp_path, monkeypatch):
+    calls = []
+    real = io._write_values
+
+    def failing(f, values, binary, *a):
+        calls.append(1)
+        if len(calls) == 2:  # after the points, in the cell data
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(f, values, binary, *a)
+
+    monkeypatch.setattr(io, "_write_values", failing)
+    with pytest.raises(OSError, match="No space left"):
+        save_vtk(result2, tmp_path / "grid.vtk")
+    assert os.listdir(tmp_path) == []
+
+
+@pytest.fixture
+def fake_pictures(monkeypatch):
+    """Replace save_figures by one writing three small files, the second partly before failing if asked."""
+    import mkgrid.plot
+
+    state = {"fail": None}
+
+    def save_figures(result, outdir):
+        paths = []
+        for name in ("density.png", "grid.png", "history.png"):
+            path = Path(outdir) / name
+            path.write_bytes(b"\x89PNG half" if name == "grid.png" and state["fail"] else b"\x89PNG")
+            if name == "grid.png" and state["fail"]:
+                raise state["fail"]
+            paths.append(path)
+        return paths
+
+    monkeypatch.setattr(mkgrid.plot, "save_figures", save_figures)
+    return state
+
+
+def test_write_outputs_report_last_and_one_run_id(result2, tmp_path, monkeypatch, fake_pictures):
+    order = []
+    real = os.replace
+
+    def recording(src, dst):
+        order.append((os.path.basename(dst), (tmp_path / "report.json").exists()))
+        return real(src, dst)
+
+    (tmp_path / "report.json").write_text("{}")  # an earlier run's
+    monkeypatch.setattr(io.os, "replace", recording)
+    files = write_outputs(result2, tmp_path)
+    names = [name for name, _ in order]
+    assert names[-1] == "report.json" and names.count("report.json") == 1
+    assert not any(existed for _, existed in order)  # the old report went first
+    assert [p.name for p in files] == names and set(names) == {"grid.npz", "grid.vtk", "report.json", *PICTURES} - {
+        "slices.png"}
+    run_id = json.loads((tmp_path / "report.json").read_text())["run_id"]
+    assert re.fullmatch(r"[0-9a-f]{32}", run_id) and load_npz(tmp_path / "grid.npz")["run_id"] == run_id
+    assert _leftovers(tmp_path) == []
+
+
+def test_write_outputs_removes_stale_outputs_only(result2, tmp_path, fake_pictures):
+    write_outputs(result2, tmp_path)
+    first = json.loads((tmp_path / "report.json").read_text())["run_id"]
+    for name in ("notes.txt", "mine.png", "grid.npz.bak"):
+        (tmp_path / name).write_text("user")
+    (tmp_path / "slices.png").write_text("stale 3-D picture")
+    write_outputs(result2, tmp_path, plots=False)
+    assert sorted(os.listdir(tmp_path)) == ["grid.npz", "grid.npz.bak", "grid.vtk", "mine.png", "notes.txt",
+                                            "report.json"]
+    second = json.loads((tmp_path / "report.json").read_text())["run_id"]
+    assert second != first and load_npz(tmp_path / "grid.npz")["run_id"] == second
+
+
+@pytest.mark.parametrize("which", ["result2", "result3"])
+def test_pictures_list_names_every_picture(which, request, tmp_path):
+    from mkgrid.plot import save_figures
+
+    names = {p.name for p in save_figures(request.getfixturevalue(which), tmp_path)}
+    assert names <= set(PICTURES) and set(PICTURES) <= set(OUTPUT_FILES)
+
+
+@pytest.mark.parametrize("where", ["npz", "vtk", "picture", "report"])
+def test_write_outputs_failure_leaves_no_outputs(where, result2, tmp_path, monkeypatch, fake_pictures):
+    write_outputs(result2, tmp_path)  # an earlier, complete run
+    (tmp_path / "notes.txt").write_text("user")
+    enospc = OSError(errno.ENOSPC, "No space left on device")
+    if where == "npz":
+        monkeypatch.setattr(io.np, "savez_compressed", lambda f, **kw: (f.write(b"PK half"), _raise(enospc)))
+    elif where == "vtk":
+        monkeypatch.setattr(io, "_write_values", lambda *a, **k: _raise(enospc))
+    elif where == "picture":
+        fake_pictures["fail"] = enospc
+    else:
+        monkeypatch.setattr(io.json, "dumps", lambda *a, **k: _raise(enospc))
+    with pytest.raises(OSError, match="No space left"):
+        write_outputs(result2, tmp_path)
+    assert os.listdir(tmp_path) == ["notes.txt"]
+
+
+def _raise(exc):
+    raise exc

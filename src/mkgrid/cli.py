@@ -1,15 +1,43 @@
 """Command line: ``mkgrid solve`` and ``mkgrid reproduce``.
 
-Exit codes: 0 success, 1 bad input (one line ``mkgrid: error: ...`` on
-stderr), 2 the solver did not converge (outputs are still written) or a
-command-line usage error.
+Exit codes
+----------
+===  ==========================================================================
+0    success: the solve converged (status ``converged``)
+1    bad input, one line ``mkgrid: error: ...`` on stderr: a bad density,
+     example, ``n`` or option, a grid too large for the memory
+     (:func:`mkgrid.resources.check_memory`), an unusable ``--out``, or output
+     files that could not be written (a full disk)
+2    a command-line usage error
+3    reserved for refused outputs
+4    ``max_iterations``: the iteration limit was reached
+5    ``stagnated``: the residual stopped decreasing
+6    ``diverged``: the residual grew without bound or became NaN
+7    ``linear_solver_failed``: a linear solve failed
+8    ``line_search_failed``: no step decreased the residual
+9    ``tangled``: converged, but some cell is inverted
+10   ``left_box``: converged, but some vertex lies outside the box
+130  interrupted by SIGINT (Ctrl-C)
+143  terminated by SIGTERM
+===  ==========================================================================
+
+Codes 4-10 are :data:`mkgrid.EXIT_CODES`: the outputs are still written and
+one stderr line gives the status and the solver's message.  Bad input and a
+solve interrupted before it returns leave the output folder as it was; a
+write that fails (1) or is interrupted (130, 143) leaves no temporary file, no
+``report.json`` and none of mkgrid's files (:func:`mkgrid.io.write_outputs`).
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
+import signal
 import sys
+import tempfile
+import threading
+import time
 import warnings
 from contextlib import contextmanager
 from pathlib import Path
@@ -19,6 +47,19 @@ from .errors import InputError
 __all__ = ["main", "run", "build_parser"]
 
 PROG = "mkgrid"
+
+#: options whose value is an expression, which may start with "-" (``--density -x+2``)
+_EXPRESSION_OPTIONS = ("--density",)
+
+_SIGNALS = ("SIGINT", "SIGTERM")
+
+
+class _Interrupted(BaseException):
+    """Raised by the CLI's signal handlers; a BaseException so that no ``except Exception`` swallows it."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
 
 
 class _UsageError(Exception):
@@ -55,6 +96,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--method", default="newton", metavar="NAME", help="newton (default), policy or thesis")
     s.add_argument("--tol", type=float, metavar="X", help="solver tolerance")
     s.add_argument("--maxiter", type=int, metavar="M", help="most iterations")
+    s.add_argument("--stopping", metavar="NAME", help="with --method thesis: tight (default) or thesis (the "
+                   "norm and tolerance closest to the thesis's tables; docs/method.md)")
     s.add_argument("--out", type=Path, default=Path("mkgrid-out"), metavar="DIR",
                    help="output folder (default ./mkgrid-out)")
     s.add_argument("--no-plots", action="store_true", help="do not write the PNG pictures")
@@ -67,7 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--n-values", type=int, nargs="+", metavar="N",
                    help="cells per side (default 10 20 40 80 in 2-D, 10 20 40 in 3-D)")
     r.add_argument("--method", default="newton", metavar="NAME", help="newton (default), policy or thesis")
-    r.add_argument("--markdown", type=Path, metavar="FILE", help="also write the Markdown table here")
+    r.add_argument("--stopping", metavar="NAME", help="with --method thesis: tight (default) or thesis")
+    r.add_argument("--markdown", type=Path, metavar="FILE", help="also write the Markdown table here "
+                   "(and the convergence histories beside it, FILE's name + -history.png)")
     r.add_argument("--json", type=Path, metavar="FILE", help="also write the rows as JSON here")
     return p
 
@@ -90,64 +135,282 @@ def _logging_to_stderr(verbose: bool):
         logger.setLevel(old_level)
 
 
-def _solve(args) -> int:
-    from . import io, solve
+def _density_of(args) -> tuple[object, str, int]:
+    """The density, its label and the dimension that ``mkgrid solve``'s arguments name."""
     from .examples import example
 
     if args.example is not None and args.density is not None:
         raise InputError("--example and --density cannot be used together: give one density")
     if args.density is not None:
-        density, label = args.density, f"density {args.density!r}"
-        dim = args.dim if args.dim is not None else 2
-    else:
-        k = 1 if args.example is None else args.example
-        ex = example(k)
-        density, label = ex.number, f"example {ex.number} ({ex.title})"
-        dim = args.dim if args.dim is not None else ex.dim
-    options = {k: v for k, v in (("tol", args.tol), ("maxiter", args.maxiter)) if v is not None}
-    result = solve(density, n=args.n, dim=dim, method=args.method, **options)
+        return args.density, f"density {args.density!r}", args.dim if args.dim is not None else 2
+    ex = example(1 if args.example is None else args.example)
+    return ex.number, f"example {ex.number} ({ex.title})", args.dim if args.dim is not None else ex.dim
 
-    out = args.out
+
+def _probe_writable(folder: Path) -> None:
+    """Create and remove a temporary file in ``folder``; raises OSError if it cannot be written."""
+    fd, name = tempfile.mkstemp(dir=folder, prefix=".mkgrid-probe-", suffix=".tmp")
+    os.close(fd)
+    os.unlink(name)
+
+
+def _remove_created(folders: list[Path]) -> None:
+    """Remove the folders :func:`_prepare_out` created (deepest first), as long as they are empty."""
+    for folder in folders:
+        try:
+            folder.rmdir()
+        except OSError:
+            return
+
+
+def _prepare_out(out: Path) -> list[Path]:
+    """Check ``--out`` before any solve work: create it if missing and test-write a file in it.
+
+    Returns
+    -------
+    list of Path
+        The folders created, deepest first (removed again if the solve fails).
+    """
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {str(out)!r} is a file, not a folder: name a folder for the output files")
+    created = [p for p in (out, *out.parents) if not p.exists()]
     try:
         out.mkdir(parents=True, exist_ok=True)
-        files = [io.save_npz(result, out / "grid.npz"), io.save_report(result, out / "report.json"),
-                 io.save_vtk(result, out / "grid.vtk")]
-        if not args.no_plots:
-            from .plot import save_figures
+        _probe_writable(out)
+    except OSError as e:
+        _remove_created(created)
+        raise InputError(f"--out {str(out)!r} is not a writable folder: {e.strerror or e}") from None
+    return created
 
-            files += save_figures(result, out)
+
+def _write(result, out: Path, plots: bool) -> list:
+    """:func:`mkgrid.io.write_outputs`, with OSError (a full disk) turned into a one-line InputError."""
+    from . import io
+
+    try:
+        return io.write_outputs(result, out, plots=plots)
     except OSError as e:
         raise InputError(f"cannot write the output files in {str(out)!r}: {e.strerror or e}") from None
 
+
+def _print_summary(result, label: str, files: list) -> None:
     d = result.diagnostics
+    print(f"{PROG}: {label}, {result.dim}-D, n={result.n}, method {result.method}")
+    print(f"  converged: {'yes' if result.converged else 'NO'} ({result.message})")
+    print(f"  Error: {d.error:.3e}   d^(1/{result.dim}): {d.displacement_root:.4f}   "
+          f"iterations: {result.iterations}   function evaluations: {result.function_evaluations}   "
+          f"wall time: {result.timings['wall_time']:.3g} s")
+    print("  files: " + ", ".join(str(f) for f in files))
+
+
+def _solve(args) -> int:
+    from . import solve
+
+    density, label, dim = _density_of(args)
+    options = {k: v for k, v in (("tol", args.tol), ("maxiter", args.maxiter), ("stopping", args.stopping))
+               if v is not None}
+    created = _prepare_out(args.out)
+    try:
+        result = solve(density, n=args.n, dim=dim, method=args.method, **options)
+        _check_signals()
+        files = _write(result, args.out, plots=not args.no_plots)
+    except BaseException:
+        _remove_created(created)  # those still empty
+        raise
     if not args.quiet:
-        print(f"{PROG}: {label}, {result.dim}-D, n={result.n}, method {result.method}")
-        print(f"  converged: {'yes' if result.converged else 'NO'} ({result.message})")
-        print(f"  Error: {d.error:.3e}   d^(1/{result.dim}): {d.displacement_root:.4f}   "
-              f"iterations: {result.iterations}   function evaluations: {result.function_evaluations}   "
-              f"wall time: {result.timings['wall_time']:.3g} s")
-        print("  files: " + ", ".join(str(f) for f in files))
+        _print_summary(result, label, files)
     if not result.converged:
-        print(f"{PROG}: warning: the solver did not converge: {result.message}", file=sys.stderr)
-        return 2
-    return 0
+        print(f"{PROG}: warning: not converged, status {result.status} (exit {result.exit_code}): "
+              f"{' '.join(str(result.message).split())}", file=sys.stderr)
+    return result.exit_code
+
+
+def _write_text(path: Path, text: str) -> None:
+    from .io import atomic_path
+
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
 
 
 def _reproduce(args) -> int:
-    from .reproduce import reproduce, to_json, to_markdown
+    from .reproduce import reproduce, save_history_figure, to_json, to_markdown
 
     kwargs = {} if args.n_values is None else {"n_values": tuple(args.n_values)}
-    rows = reproduce(args.example, method=args.method, **kwargs)
+    if args.stopping is not None:
+        kwargs["stopping"] = args.stopping
+    histories = {}
+    rows = reproduce(args.example, method=args.method, histories=histories, **kwargs)
     md = to_markdown(rows)
     try:
         if args.markdown is not None:
-            args.markdown.write_text(md)
+            _write_text(args.markdown, md)
         if args.json is not None:
-            args.json.write_text(to_json(rows))
+            _write_text(args.json, to_json(rows))
+        table = args.markdown if args.markdown is not None else args.json
+        if table is not None:  # the convergence histories (as Figs 4.4-4.5) beside the table
+            save_history_figure(args.example, histories, table.with_name(table.stem + "-history.png"),
+                                method=args.method, stopping=args.stopping)
     except OSError as e:
         raise InputError(f"cannot write {e.filename!r}: {e.strerror or e}") from None
     print(md, end="")
     return 0
+
+
+def _join_expression_values(argv: list[str], option_strings) -> list[str]:
+    """Rewrite ``--density VALUE`` as ``--density=VALUE`` when VALUE starts with "-" (``-x+2``).
+
+    argparse would read such a value as an option; a value that is one of the
+    parser's options (``--density --n 8``) is left alone for argparse to report.
+    """
+    out, i = [], 0
+    while i < len(argv):
+        token = argv[i]
+        if token == "--":
+            return out + argv[i:]
+        nxt = argv[i + 1] if i + 1 < len(argv) else None
+        if (token in _EXPRESSION_OPTIONS and nxt is not None and nxt.startswith("-")
+                and nxt.split("=", 1)[0] not in option_strings):
+            out.append(f"{token}={nxt}")
+            i += 2
+            continue
+        out.append(token)
+        i += 1
+    return out
+
+
+def _option_strings(parser: argparse.ArgumentParser) -> set[str]:
+    """Every option string of ``parser`` and of its subcommands."""
+    found = set()
+    for action in parser._actions:
+        found.update(action.option_strings)
+        for sub in (getattr(action, "choices", None) or {}).values():
+            if isinstance(sub, argparse.ArgumentParser):
+                found |= _option_strings(sub)
+    return found
+
+
+def _parse(argv: list[str]):
+    """Parse ``argv``: the namespace, or the exit code of a usage error, ``--help`` or ``--version``."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(_join_expression_values(argv, _option_strings(parser)))
+    except _UsageError as e:
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 2
+    except SystemExit as e:  # --help, --version
+        return int(e.code or 0) if not isinstance(e.code, str) else 2
+    if args.command is None:
+        parser.print_usage(sys.stderr)
+        return 2
+    return args
+
+
+class _SignalGuard:
+    """SIGINT and SIGTERM handlers that raise :class:`_Interrupted`, and the checks for one that got lost.
+
+    The first signal raises; a repeat within :attr:`REARM_S` seconds is
+    ignored, so that the cleanup the first one set off (removing temporary
+    files, milliseconds) is not itself interrupted.  Python discards an
+    exception raised where it cannot propagate (a ctypes callback, a
+    ``__del__``: reported to :func:`sys.unraisablehook`, which
+    :meth:`unraisable` silences) and Numba's compiled code can swallow one
+    silently (a handler run inside its unpickling callback).  So a repeat
+    after :attr:`REARM_S`, or after an unraisable report, raises again, and
+    :meth:`check`, called when the solve returns and before any file is
+    written, raises an interrupt that never reached :func:`main`: late
+    rather than never.
+    """
+
+    REARM_S = 1.0
+
+    def __init__(self):
+        self.signum = None  # the signal raised, once one came
+        self.raised_at = 0.0
+        self.lost = False
+
+    def handler(self, signum, frame):
+        now = time.monotonic()
+        if self.signum is None or self.lost or now - self.raised_at > self.REARM_S:
+            self.signum, self.raised_at, self.lost = signum, now, False
+            raise _Interrupted(signum)
+
+    def unraisable(self, hookargs, previous=None):
+        if isinstance(hookargs.exc_value, _Interrupted):
+            self.lost = True
+            return
+        (previous or sys.__unraisablehook__)(hookargs)
+
+    def check(self) -> None:
+        if self.signum is not None:
+            raise _Interrupted(self.signum)
+
+
+_GUARD: _SignalGuard | None = None
+
+
+def _check_signals() -> None:
+    """Raise :class:`_Interrupted` for a signal whose exception was lost (:class:`_SignalGuard`)."""
+    if _GUARD is not None:
+        _GUARD.check()
+
+
+@contextmanager
+def _signals_raise():
+    """While active, SIGINT and SIGTERM raise :class:`_Interrupted` (:class:`_SignalGuard`).
+
+    The previous handlers and :func:`sys.unraisablehook` are restored
+    afterwards.  A signal that is ignored (``nohup``, a background job of a
+    script) stays ignored, and outside the main thread (where Python allows no
+    handlers) nothing is installed.
+    """
+    global _GUARD
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    guard, hook = _SignalGuard(), sys.unraisablehook
+    signums = [getattr(signal, name) for name in _SIGNALS
+               if hasattr(signal, name) and signal.getsignal(getattr(signal, name)) is not signal.SIG_IGN]
+    previous = {s: signal.signal(s, guard.handler) for s in signums}
+    sys.unraisablehook = lambda args: guard.unraisable(args, hook)
+    _GUARD = guard
+    try:
+        yield
+    finally:
+        _GUARD = None
+        for s, h in previous.items():
+            signal.signal(s, h)
+        sys.unraisablehook = hook
+
+
+def _run_command(args) -> int:
+    """Run the parsed command with logging to stderr; bad input becomes one ``mkgrid: error:`` line and 1."""
+    with _logging_to_stderr(args.verbose), warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            code = _solve(args) if args.command == "solve" else _reproduce(args)
+        except InputError as e:
+            print(f"{PROG}: error: {' '.join(str(e).split())}", file=sys.stderr)
+            return 1
+    for w in caught:
+        print(f"{PROG}: warning: {' '.join(str(w.message).split())}", file=sys.stderr)
+    return code
+
+
+def _interrupting_signal(exc: BaseException) -> int | None:
+    """The signal behind ``exc``: :class:`_Interrupted` or ``KeyboardInterrupt``, itself or as its cause/context.
+
+    Compiled code can wrap the exception a signal handler raised (Numba's
+    dispatcher: ``SystemError: ... returned a result with an exception set``).
+    """
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, _Interrupted):
+            return exc.signum
+        if isinstance(exc, KeyboardInterrupt):
+            return int(signal.SIGINT)
+        exc = exc.__cause__ or exc.__context__
+    return None
 
 
 def main(argv=None) -> int:
@@ -162,32 +425,21 @@ def main(argv=None) -> int:
     Returns
     -------
     int
-        Exit code: 0 success, 1 bad input, 2 no convergence or usage error.
+        The exit code (the table in this module's docstring): 0 success,
+        1 bad input, 2 a usage error, 4-10 a solve that did not converge
+        (``result.exit_code``), 130/143 SIGINT/SIGTERM.
     """
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv:
-        argv = ["solve"]
-    parser = build_parser()
     try:
-        args = parser.parse_args(argv)
-    except _UsageError as e:
-        print(f"{PROG}: error: {e}", file=sys.stderr)
-        return 2
-    except SystemExit as e:  # --help, --version
-        return int(e.code or 0) if not isinstance(e.code, str) else 2
-    if args.command is None:
-        parser.print_usage(sys.stderr)
-        return 2
-    with _logging_to_stderr(args.verbose), warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        try:
-            code = _solve(args) if args.command == "solve" else _reproduce(args)
-        except InputError as e:
-            print(f"{PROG}: error: {' '.join(str(e).split())}", file=sys.stderr)
-            return 1
-    for w in caught:
-        print(f"{PROG}: warning: {' '.join(str(w.message).split())}", file=sys.stderr)
-    return code
+        with _signals_raise():
+            args = _parse(argv or ["solve"])
+            return args if isinstance(args, int) else _run_command(args)
+    except BaseException as e:
+        signum = _interrupting_signal(e)
+        if signum is None:
+            raise
+        print(f"{PROG}: interrupted by {signal.Signals(signum).name}", file=sys.stderr)
+        return 128 + signum
 
 
 def run() -> None:

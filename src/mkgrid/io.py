@@ -2,6 +2,11 @@
 
 Array conventions follow :mod:`mkgrid.grid` (``indexing="ij"``).  The VTK
 writer converts to VTK's point order (x fastest) itself.
+
+Every file is written under a temporary name in its folder and renamed into
+place (:func:`os.replace`), so that no reader sees half a file.
+:func:`write_outputs` writes a whole output folder: the data files, the
+pictures, and ``report.json`` last, all with one run id.
 """
 
 from __future__ import annotations
@@ -9,16 +14,65 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
+import shutil
+import tempfile
+import uuid
+from contextlib import contextmanager, suppress
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["save_npz", "load_npz", "save_report", "json_safe", "save_vtk", "vtk_order"]
+__all__ = ["save_npz", "load_npz", "save_report", "json_safe", "save_vtk", "vtk_order", "write_outputs",
+           "atomic_path", "new_run_id", "DATA_FILES", "PICTURES", "REPORT", "OUTPUT_FILES", "TEMP_SUFFIX"]
 
 log = logging.getLogger(__name__)
 
+#: the data files of an output folder (:func:`write_outputs`)
+DATA_FILES = ("grid.npz", "grid.vtk")
+#: every picture :func:`mkgrid.plot.save_figures` may write (2-D: density, grid, history; 3-D: slices for grid)
+PICTURES = ("density.png", "grid.png", "slices.png", "history.png")
+#: the summary, written last: its presence means the folder's files are complete and of one run
+REPORT = "report.json"
+#: every name mkgrid writes into an output folder; nothing else there is ever removed
+OUTPUT_FILES = DATA_FILES + PICTURES + (REPORT,)
+#: how the temporary files and folders of an unfinished write end (they start with a dot)
+TEMP_SUFFIX = ".tmp"
 
-def save_npz(result, path) -> Path:
+
+def new_run_id() -> str:
+    """A fresh run id: 32 hexadecimal digits (:func:`uuid.uuid4`)."""
+    return uuid.uuid4().hex
+
+
+@contextmanager
+def atomic_path(path):
+    """Write a file under a temporary name next to ``path``, then rename it onto ``path``.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The file to create or replace.
+
+    Yields
+    ------
+    Path
+        The temporary file to write (``.NAME.XXXXXXXXXXXX.tmp`` in the same
+        folder, not yet created).  When the block ends normally it replaces
+        ``path`` with :func:`os.replace`; when anything is raised (a full disk,
+        an interrupt) it is removed and ``path`` is left as it was.
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:12]}{TEMP_SUFFIX}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def save_npz(result, path, *, run_id: str | None = None) -> Path:
     """Write the grid arrays of ``result`` to a compressed ``.npz`` archive.
 
     Parameters
@@ -26,7 +80,10 @@ def save_npz(result, path) -> Path:
     result : GridResult
         A solve's result.
     path : str or path-like
-        The file to write (NumPy appends ``.npz`` if it is missing).
+        The file to write (``.npz`` is appended if it is missing).
+    run_id : str, optional
+        Stored as the array ``run_id`` (the same id as ``report.json``'s, to
+        tell that the two belong together).
 
     Returns
     -------
@@ -37,19 +94,18 @@ def save_npz(result, path) -> Path:
     -----
     The archive holds ``vertices`` (``(N+1,)*d + (d,)``), ``potential``
     (``(N+1,)*d``), ``jacobian`` and ``target_jacobian`` (``(N,)*d``, per cell)
-    and ``controls`` (``(N+1,)*d + (d, d)``), all in ``indexing="ij"``.
+    and ``controls`` (``(N+1,)*d + (d, d)``), all in ``indexing="ij"``, and
+    ``run_id`` (a 0-d string array) when given.
     """
     path = Path(path)
     if path.suffix != ".npz":
         path = path.with_name(path.name + ".npz")
-    np.savez_compressed(
-        path,
-        vertices=np.asarray(result.vertices),
-        potential=np.asarray(result.potential),
-        jacobian=np.asarray(result.jacobian),
-        target_jacobian=np.asarray(result.target_jacobian),
-        controls=np.asarray(result.controls),
-    )
+    arrays = {name: np.asarray(getattr(result, name))
+              for name in ("vertices", "potential", "jacobian", "target_jacobian", "controls")}
+    if run_id is not None:
+        arrays["run_id"] = np.array(str(run_id))
+    with atomic_path(path) as tmp, tmp.open("xb") as f:
+        np.savez_compressed(f, **arrays)
     log.info("wrote %s", path)
     return path
 
@@ -65,10 +121,13 @@ def load_npz(path) -> dict:
     Returns
     -------
     dict of str to ndarray
-        The stored arrays by name.
+        The stored arrays by name; ``run_id``, where stored, as a ``str``.
     """
     with np.load(Path(path)) as data:
-        return {k: data[k] for k in data.files}
+        arrays = {k: data[k] for k in data.files}
+    if "run_id" in arrays:
+        arrays["run_id"] = str(arrays["run_id"])
+    return arrays
 
 
 def json_safe(obj):
@@ -103,7 +162,7 @@ def json_safe(obj):
     return str(obj)
 
 
-def save_report(result, path) -> Path:
+def save_report(result, path, *, run_id: str | None = None) -> Path:
     """Write ``result.report()`` as JSON (indent 2; NaN and infinities become ``null``).
 
     Parameters
@@ -112,6 +171,8 @@ def save_report(result, path) -> Path:
         A solve's result.
     path : str or path-like
         The file to write, conventionally ``report.json``.
+    run_id : str, optional
+        Added as ``"run_id"`` (the id of the ``grid.npz`` it describes).
 
     Returns
     -------
@@ -119,7 +180,12 @@ def save_report(result, path) -> Path:
         The file written.
     """
     path = Path(path)
-    path.write_text(json.dumps(json_safe(result.report()), indent=2, allow_nan=False) + "\n")
+    report = result.report()
+    if run_id is not None:
+        report["run_id"] = str(run_id)
+    text = json.dumps(json_safe(report), indent=2, allow_nan=False) + "\n"
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
     log.info("wrote %s", path)
     return path
 
@@ -199,7 +265,7 @@ def save_vtk(result, path, *, binary: bool = True) -> Path:
     npts, ncells = points.shape[0], n**d
     rho = result.density(np.clip(vertices, 0.0, 1.0))
     title = " ".join(f"mkgrid {d}-D grid, n={n}, method={result.method}, density={result.density.name}".split())
-    with path.open("wb") as f:
+    with atomic_path(path) as tmp, tmp.open("xb") as f:
         def line(text):
             f.write((text + "\n").encode("ascii", "replace"))
 
@@ -225,3 +291,79 @@ def save_vtk(result, path, *, binary: bool = True) -> Path:
         _write_values(f, vtk_order(rho), binary)
     log.info("wrote %s", path)
     return path
+
+
+def _remove(path: Path) -> None:
+    """Remove the file (or link) ``path`` if there is one; folders are left alone."""
+    if path.is_symlink() or path.is_file():
+        path.unlink(missing_ok=True)
+
+
+def _remove_outputs(out: Path) -> None:
+    """Remove every file of mkgrid's names from ``out``, ignoring errors (cleaning up after a failure)."""
+    for name in OUTPUT_FILES:
+        with suppress(OSError):
+            _remove(out / name)
+
+
+def _save_pictures(result, out: Path) -> list[Path]:
+    """:func:`~mkgrid.plot.save_figures` into a temporary folder in ``out``, then each picture renamed into ``out``."""
+    from .plot import save_figures
+
+    tmp = Path(tempfile.mkdtemp(dir=out, prefix=".mkgrid-pictures-", suffix=TEMP_SUFFIX))
+    try:
+        paths = []
+        for written in save_figures(result, tmp):
+            os.replace(written, out / written.name)
+            paths.append(out / written.name)
+            log.info("wrote %s", out / written.name)
+        return paths
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def write_outputs(result, out, *, plots: bool = True, run_id: str | None = None) -> list[Path]:
+    """Write a solve's output folder: ``grid.npz``, ``grid.vtk``, the pictures, then ``report.json``.
+
+    Parameters
+    ----------
+    result : GridResult
+        A solve's result.
+    out : str or path-like
+        An existing, writable folder.
+    plots : bool
+        Whether to write the PNG pictures (:data:`PICTURES`).
+    run_id : str, optional
+        The id stored in ``grid.npz`` and ``report.json`` (default: a new
+        :func:`new_run_id`).
+
+    Returns
+    -------
+    list of Path
+        The files written, ``report.json`` last.
+
+    Notes
+    -----
+    An earlier run's ``report.json`` is removed first and its other files are
+    replaced; those of mkgrid's names (:data:`OUTPUT_FILES`) that this run
+    does not write (the pictures, after ``plots=False``) are removed before
+    ``report.json`` is written.  Each file is renamed into place complete
+    (:func:`atomic_path`).  If anything fails or is interrupted, the
+    temporary files and every file of mkgrid's names are removed before the
+    exception propagates, so the folder never holds a mixture of two runs, or
+    data without their report.  Files of other names are never touched.
+    """
+    out = Path(out)
+    run_id = new_run_id() if run_id is None else str(run_id)
+    _remove(out / REPORT)
+    try:
+        files = [save_npz(result, out / "grid.npz", run_id=run_id), save_vtk(result, out / "grid.vtk")]
+        if plots:
+            files += _save_pictures(result, out)
+        for name in set(OUTPUT_FILES) - {p.name for p in files}:
+            _remove(out / name)
+        files.append(save_report(result, out / REPORT, run_id=run_id))
+    except BaseException:
+        _remove_outputs(out)
+        raise
+    return files
