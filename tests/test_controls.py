@@ -10,7 +10,7 @@ from itertools import product
 
 import numpy as np
 import pytest
-from scipy.optimize import minimize
+from scipy.optimize import brentq, minimize
 
 from mkgrid.controls import (
     controls_from_thesis_angles,
@@ -109,16 +109,38 @@ def test_optimal_value_matches_brute_force(d):
     assert n_indefinite >= 3
 
 
-def test_optimal_value_2d_formula_batched():
-    rng = np.random.default_rng(3)
-    H = np.array([random_symmetric(rng, 2, 2.0) for _ in range(200)])
-    f = rng.uniform(0.01, 5.0, size=200)
-    T = H[:, 0, 0] + H[:, 1, 1]
-    detH = H[:, 0, 0] * H[:, 1, 1] - H[:, 0, 1] ** 2
-    expected = -T / 2 + np.sqrt(T**2 / 4 - detH + f)
+def _largest_root_by_bracketing(H, f):
+    """The largest mu with prod(lambda_i(H) + mu) = f, by Brent's method on the eigenvalues of H.
+
+    prod(lambda_i + mu) vanishes at mu = -lambda_min, increases to the right of it and is at least
+    (lambda_min + mu)^d there, so the root lies in [-lambda_min, -lambda_min + f^(1/d)] (bracketed with
+    twice that width, safe from rounding).
+    """
+    lam = np.linalg.eigvalsh(H)
+    d = len(lam)
+    lo = -lam[0]
+    hi = lo + 2 * f ** (1.0 / d)
+    return brentq(lambda mu: np.prod(lam + mu) - f, lo, hi, xtol=1e-15, rtol=4 * np.finfo(float).eps, maxiter=500)
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_optimal_value_batched_equals_bracketed_root(d):
+    """The batched root (closed form in 2-D, Newton in 3-D) against Brent's method, matrix by matrix."""
+    rng = np.random.default_rng(3 + d)
+    count = 200
+    H = np.array([random_symmetric(rng, d, 2.0) for _ in range(count)])
+    H[:4] = np.eye(d) * np.array([-1.0, 0.0, 0.5, -3.0])[:, None, None]  # repeated eigenvalues
+    H[4] = np.diag(np.arange(d) * 1e-9)  # nearly repeated
+    f = rng.uniform(0.01, 5.0, size=count)
+    f[5] = 1e-8  # tiny f: the root hugs -lambda_min
     mu, A = optimal_value(H, f)
-    assert np.allclose(mu, expected, rtol=1e-12, atol=1e-12)
-    assert np.allclose(np.linalg.det(H + mu[:, None, None] * np.eye(2)), f, rtol=1e-10)
+    expected = np.array([_largest_root_by_bracketing(H[i], f[i]) for i in range(count)])
+    assert np.allclose(mu, expected, rtol=1e-11, atol=1e-11)
+    M = H + mu[:, None, None] * np.eye(d)
+    assert np.allclose(np.linalg.det(M), f, rtol=1e-9)
+    # the maximiser is the normalised inverse of M (the AM-GM equality case)
+    Minv = np.linalg.inv(M)
+    assert np.allclose(A, Minv / np.trace(Minv, axis1=1, axis2=2)[:, None, None], atol=1e-9)
 
 
 def test_optimal_value_3d_batched_root():
@@ -271,20 +293,38 @@ def _random_S1(rng, d, count):
     return A / np.trace(A, axis1=1, axis2=2)[:, None, None]
 
 
+def _P2(theta):
+    """P(theta) of (3.2)."""
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, s], [-s, c]])
+
+
 def test_thesis_alpha_formulas_2d():
+    """The 2-D controls from (3.1)-(3.2) by matrix products, independently of the alpha formulas.
+
+    The printed alpha_ij of (3.3), which define the scheme, are P(-theta)^T D(a) P(-theta): (3.1) with
+    theta -> -theta (alpha_11, alpha_22 unchanged, alpha_12 of opposite sign).
+    """
     rng = np.random.default_rng(7)
     a = rng.uniform(0, 1, 100)
     th = rng.uniform(-np.pi, np.pi, 100)
     A = controls_from_thesis_angles(a, th)
-    # (3.3) as printed
-    assert np.allclose(A[:, 0, 0], 0.5 * (1 - (1 - 2 * a) * np.cos(2 * th)), atol=1e-14)
-    assert np.allclose(A[:, 1, 1], 0.5 * (1 + (1 - 2 * a) * np.cos(2 * th)), atol=1e-14)
-    assert np.allclose(A[:, 0, 1], 0.5 * (1 - 2 * a) * np.sin(2 * th), atol=1e-14)
-    assert np.allclose(A[:, 1, 0], A[:, 0, 1])
-    # trace one, eigenvalues a, 1-a, so 2 sqrt(a(1-a) f) = 2 (det A f)^(1/2)
+    for i in range(100):
+        D = np.diag([a[i], 1 - a[i]])
+        expected = _P2(-th[i]).T @ D @ _P2(-th[i])
+        assert np.allclose(A[i], expected, atol=1e-14)
+        as_31 = _P2(th[i]).T @ D @ _P2(th[i])  # (3.1) literally
+        assert np.allclose(np.diag(A[i]), np.diag(as_31), atol=1e-14)
+        assert A[i, 0, 1] == pytest.approx(-as_31[0, 1], abs=1e-14)
+    # symmetric, trace one, eigenvalues a and 1 - a, so 2 sqrt(a(1-a) f) = 2 (det A f)^(1/2)
+    assert np.array_equal(A[:, 1, 0], A[:, 0, 1])
     assert np.allclose(np.trace(A, axis1=1, axis2=2), 1)
     assert np.allclose(np.linalg.det(A), a * (1 - a), atol=1e-14)
     assert np.allclose(np.sort(np.linalg.eigvalsh(A), axis=1), np.sort(np.stack([a, 1 - a], 1), axis=1))
+    # theta = 0: D itself; theta = pi/4: equal diagonal, alpha_12 = (1 - 2a)/2
+    assert np.allclose(controls_from_thesis_angles(a, 0 * a), np.stack([np.diag([x, 1 - x]) for x in a]))
+    A45 = controls_from_thesis_angles(a, np.full(100, np.pi / 4))
+    assert np.allclose(A45[:, 0, 0], 0.5) and np.allclose(A45[:, 0, 1], 0.5 * (1 - 2 * a))
 
 
 def test_thesis_round_trip_2d():
@@ -298,18 +338,30 @@ def test_thesis_round_trip_2d():
     assert np.allclose(np.minimum(a, 1 - a), np.linalg.eigvalsh(A)[:, 0], atol=1e-13)
 
 
+def _rotation(axis, angle):
+    """The elementary rotation about coordinate axis ``axis`` (0 = x, 1 = y, 2 = z)."""
+    c, s = np.cos(angle), np.sin(angle)
+    i, j = [k for k in range(3) if k != axis]
+    R = np.eye(3)
+    R[i, i] = R[j, j] = c
+    R[i, j], R[j, i] = (-s, s) if axis != 1 else (s, -s)
+    return R
+
+
 def _P_thesis(th, ph, ps):
-    """P of (3.5), third row corrected to (-sin phi, cos phi sin theta, cos phi cos theta)."""
-    ct, st, cp, sp, cs, ss = np.cos(th), np.sin(th), np.cos(ph), np.sin(ph), np.cos(ps), np.sin(ps)
-    return np.array([
-        [cs * cp, -ss * ct + cs * sp * st, ss * st + cs * sp * ct],
-        [ss * cp, cs * ct + ss * sp * st, -cs * st + ss * sp * ct],
-        [-sp, cp * st, cp * ct],
-    ])
+    """P of (3.4)-(3.5) as the rotation R_z(psi) R_y(phi) R_x(theta) (yaw, pitch, roll).
+
+    Its first two rows are those printed in (3.5); the printed third row repeats an entry, the
+    product's is (-sin phi, cos phi sin theta, cos phi cos theta).
+    """
+    return _rotation(2, ps) @ _rotation(1, ph) @ _rotation(0, th)
 
 
 def test_thesis_alpha_formulas_3d():
     rng = np.random.default_rng(9)
+    assert np.allclose(_rotation(2, np.pi / 2) @ [1.0, 0, 0], [0, 1.0, 0])  # right-handed
+    assert np.allclose(_rotation(1, np.pi / 2) @ [0, 0, 1.0], [1.0, 0, 0])
+    assert np.allclose(_rotation(0, np.pi / 2) @ [0, 1.0, 0], [0, 0, 1.0])
     for _ in range(30):
         a1 = rng.uniform(0, 1)
         a2 = rng.uniform(0, 1 - a1)
@@ -317,17 +369,26 @@ def test_thesis_alpha_formulas_3d():
         th, ph, ps = rng.uniform(-np.pi, np.pi, 3)
         A = controls_from_thesis_angles(a1, a2, th, ph, ps)
         P = _P_thesis(th, ph, ps)
-        assert np.allclose(P @ P.T, np.eye(3), atol=1e-14)
+        assert np.allclose(P @ P.T, np.eye(3), atol=1e-14) and np.linalg.det(P) == pytest.approx(1.0)
         assert np.allclose(A, P.T @ np.diag([a1, a2, a3]) @ P, atol=1e-14)
-        # printed alpha_11 and alpha_33 of (3.6)
+        # the rows of P are eigenvectors of A with eigenvalues a1, a2, 1 - a1 - a2
+        for row, a in zip(P, (a1, a2, a3)):
+            assert np.allclose(A @ row, a * row, atol=1e-14)
+        # alpha_11, alpha_22, alpha_33, alpha_13, alpha_23 as printed below (3.6) in the thesis
         ct, st, cp, sp, cs, ss = np.cos(th), np.sin(th), np.cos(ph), np.sin(ph), np.cos(ps), np.sin(ps)
         a11 = cs**2 * cp**2 * a1 + ss**2 * cp**2 * a2 + sp**2 * a3
+        a22 = ((-ss * ct + cs * sp * st) ** 2 * a1 + (cs * ct + ss * sp * st) ** 2 * a2 + cp**2 * st**2 * a3)
         a33 = (ss * st + cs * sp * ct) ** 2 * a1 + (-cs * st + ss * sp * ct) ** 2 * a2 + cp**2 * ct**2 * a3
+        a13 = (cs * cp * (ss * st + cs * sp * ct) * a1 + ss * cp * (-cs * st + ss * sp * ct) * a2
+               - sp * cp * ct * a3)
         a23 = ((-ss * ct + cs * sp * st) * (ss * st + cs * sp * ct) * a1
                + (cs * ct + ss * sp * st) * (-cs * st + ss * sp * ct) * a2 + cp**2 * st * ct * a3)
-        assert A[0, 0] == pytest.approx(a11, abs=1e-14)
-        assert A[2, 2] == pytest.approx(a33, abs=1e-14)
-        assert A[1, 2] == pytest.approx(a23, abs=1e-14)
+        # the printed alpha_12 has sin(psi) cos(theta) in its second term where P^T D P has sin(psi) cos(phi)
+        a12 = (cs * cp * (-ss * ct + cs * sp * st) * a1 + ss * cp * (cs * ct + ss * sp * st) * a2
+               - sp * cp * st * a3)
+        for (k, l), printed in {(0, 0): a11, (1, 1): a22, (2, 2): a33, (0, 2): a13, (1, 2): a23,
+                                (0, 1): a12}.items():
+            assert A[k, l] == pytest.approx(printed, abs=1e-14), (k, l)
         assert np.linalg.det(A) == pytest.approx(a1 * a2 * a3, abs=1e-14)
 
 

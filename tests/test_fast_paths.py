@@ -1,5 +1,7 @@
 """Every fast path against the straightforward reference it replaces."""
 
+import importlib.util
+
 import numpy as np
 import pytest
 import scipy.sparse.linalg as spla
@@ -10,7 +12,9 @@ from mkgrid.grid import Grid
 from mkgrid.linalg import DirectSolver, MultigridSolver
 from mkgrid.stencils import apply_operator, operator_coefficients, pattern
 
-numba = pytest.importorskip("numba")
+# only the compiled kernels need numba; the other fast paths are tested without it
+needs_numba = pytest.mark.skipif(importlib.util.find_spec("numba") is None,
+                                 reason="numba is not installed (pip install 'mkgrid[fast]')")
 
 
 def _random_inputs(rng, n, d, spread):
@@ -25,6 +29,7 @@ def _random_inputs(rng, n, d, spread):
     return diag, cp, cm, f
 
 
+@needs_numba
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("spread", [0.01, 0.3])
 def test_compiled_controls_equal_numpy_reference(dim, spread):
@@ -43,6 +48,7 @@ def test_compiled_controls_equal_numpy_reference(dim, spread):
     assert same.mean() > 0.99
 
 
+@needs_numba
 def test_compiled_controls_on_a_grid_field():
     res = mkgrid.solve(4, n=8, tol=1e-3)
     from mkgrid.stencils import second_differences
@@ -57,6 +63,7 @@ def test_compiled_controls_on_a_grid_field():
     assert np.max(np.abs(fast.source - ref.source)) < 1e-12
 
 
+@needs_numba
 @pytest.mark.parametrize("n,dim", [(2, 2), (3, 2), (7, 2), (2, 3), (3, 3), (6, 3)])
 def test_compiled_pattern_equals_numpy_builder(n, dim):
     pattern.cache_clear()
