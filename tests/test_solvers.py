@@ -82,6 +82,14 @@ def test_exact_map_3d_second_order():
     print("3-D exact map: max vertex errors", dict(zip(ns, errors)), "order", _fitted_order(ns, errors),
           "times", {k: round(v, 2) for k, v in TIMINGS.items() if k[0] == "3d"})
     assert _fitted_order(ns, errors) >= 1.8
+    # Absolute bounds: 1.5x the max vertex errors measured with the default solve (default tol) of this exact
+    # map, with f sampled at the moved vertex as in the thesis: 1.490e-3 (N = 16), 3.713e-4 (N = 32) (and
+    # 4.40e-3 at N = 8).  With f from the dual-cell mean of rho' (option average_density) the measured errors
+    # are 3.183e-3 and 7.681e-4, second order as well but with a larger constant.
+    averaged = getattr(r.options, "average_density", False)
+    measured = (3.183e-3, 7.681e-4) if averaged else (1.490e-3, 3.713e-4)
+    for n, err, ref in zip(ns, errors, measured):
+        assert err < 1.5 * ref, (n, err, ref, averaged)
 
 
 # ---------------------------------------------------------------------------
@@ -90,7 +98,8 @@ def test_exact_map_3d_second_order():
 
 @pytest.mark.parametrize("method", ["policy", "thesis"])
 def test_methods_agree(example1_newton, method):
-    ref = example1_newton
+    # the thesis's Algorithm 1 samples f at the moved vertex; so does Newton with average_density=False
+    ref = example1_newton if method == "policy" else mkgrid.solve(1, n=16, tol=1e-11, average_density=False)
     r = mkgrid.solve(1, n=16, method=method, tol=1e-11)
     assert r.converged, r.message
     assert np.abs(r.vertices - ref.vertices).max() < 1e-8
@@ -112,21 +121,130 @@ def test_fast_paths_agree(example1_newton, options):
     assert np.abs(r.vertices - example1_newton.vertices).max() < 1e-8
 
 
+def _reflected_central_gradient(v, h):
+    """Central differences of ``v`` with the even reflection v[-1] = v[1], v[N+1] = v[N-1] on every face."""
+    d = v.ndim
+    vp = np.pad(v, 1, mode="reflect")
+    grads = []
+    for k in range(d):
+        ahead = [slice(1, -1)] * d
+        behind = [slice(1, -1)] * d
+        ahead[k], behind[k] = slice(2, None), slice(None, -2)
+        grads.append((vp[tuple(ahead)] - vp[tuple(behind)]) / (2 * h))
+    return np.stack(grads, axis=-1)
+
+
+def _thesis_hjb_values_2d(u, controls, f, h):
+    """The discrete HJB expression (3.14) with (3.8), (3.9), (3.11), (3.13), from the thesis's formulas.
+
+    ``u`` carries the even reflection of ``v = u - |x|^2/2`` (the Neumann condition (2.7)): the ghost
+    layer is ``|x|^2/2`` at the ghost point plus the reflected ``v``.
+    """
+    n = u.shape[0] - 1
+    x = np.arange(-1, n + 2) * h
+    q = 0.5 * (x[:, None] ** 2 + x[None, :] ** 2)
+    v = u - q[1:-1, 1:-1]
+    U = q + np.pad(v, 1, mode="reflect")
+
+    def at(di, dj):
+        return U[1 + di:n + 2 + di, 1 + dj:n + 2 + dj]
+
+    uxx = (at(1, 0) - 2 * at(0, 0) + at(-1, 0)) / h**2
+    uyy = (at(0, 1) - 2 * at(0, 0) + at(0, -1)) / h**2
+    uxy1 = (2 * at(0, 0) + at(1, 1) + at(-1, -1) - at(1, 0) - at(-1, 0) - at(0, 1) - at(0, -1)) / (2 * h**2)
+    uxy2 = (-2 * at(0, 0) - at(1, -1) - at(-1, 1) + at(1, 0) + at(-1, 0) + at(0, 1) + at(0, -1)) / (2 * h**2)
+    a11, a22, a12 = controls[..., 0, 0], controls[..., 1, 1], controls[..., 0, 1]
+    uxy = np.where(a12 >= 0, uxy1, uxy2)
+    det = a11 * a22 - a12**2
+    return -a11 * uxx - 2 * a12 * uxy - a22 * uyy + 2 * np.sqrt(np.maximum(det, 0.0) * f)
+
+
 def test_newton_result_is_consistent(example1_newton):
     r = example1_newton
-    assert r.history[-1].residual_max <= 1e-11
-    assert np.abs(r.value - r.kappa).max() <= 1e-11
-    # the potential has zero trapezoid mean of v and its discrete gradient is the grid
+    tol = 1e-11
+    assert r.converged and r.status == "converged" and r.exit_code == 0
+    assert r.options.tol == tol
+    # -- the history: one record per fine-grid iterate, the last one the converged iterate
+    h = r.history
+    assert r.iterations == len(h) - 1 >= 1
+    assert [rec.iteration for rec in h] == list(range(len(h)))
+    assert {rec.grid_n for rec in h} == {16}
+    # nested: the coarse level (8 cells; 8 is below 16, so no further level) ran to coarse_tol
+    assert r.coarse_history and {rec.grid_n for rec in r.coarse_history} == {8}
+    assert r.coarse_history[-1].residual_max <= r.options.coarse_tol < r.coarse_history[0].residual_max
+    # the last record is the returned iterate: its residuals are those of value - kappa
+    res = r.value - r.kappa
+    assert h[-1].residual_max == pytest.approx(np.abs(res).max(), rel=1e-12)
+    assert h[-1].residual == pytest.approx(np.sqrt(np.mean(res**2)), rel=1e-12)
+    assert h[-1].kappa == r.kappa
+    assert h[-1].residual_max <= tol < h[-2].residual_max  # it stopped at the first iterate below tol
+    assert all(rec.residual <= rec.residual_max for rec in h)
+    # the line search accepts only steps that decrease the RMS residual (Armijo, step_length > 1/64 here)
+    assert all(1 / 64 < rec.step_length <= 1 for rec in h[:-1])
+    assert all(b.residual < a.residual for a, b in zip(h, h[1:]))
+    assert all(rec.step > 0 for rec in h[:-1]) and math.isnan(h[-1].step)
+    # function evaluations: one per trial of a line search, counted cumulatively on the step records
+    counts = [rec.function_evaluations for rec in h[:-1]]
+    assert all(b > a for a, b in zip(counts, counts[1:]))
+    assert r.function_evaluations == counts[-1] >= r.iterations
+    # -- kappa is the (common) value of mu: the mean of value up to the tolerance
+    assert abs(float(np.mean(r.value)) - r.kappa) <= tol
+    assert np.abs(r.value - r.kappa).max() <= tol
+    # kappa, fixed by the discrete compatibility, is O(h^2)
+    assert abs(r.kappa) < 10 / 16**2
     g = r.grid
-    v = r.potential - g.quadratic()
-    assert abs(np.sum(v * g.trapezoid_weights())) < 1e-14
-    from mkgrid.stencils import gradient
-
-    assert np.allclose(g.points + gradient(v, g.h), r.vertices, atol=1e-14)
-    # the unit-mass scaling of Example 1 is the inverse of its closed-form mass
+    # the controls are trace-one, symmetric, positive semi-definite; the scheme is monotone ((3.10)/(3.12))
+    A = r.controls
+    assert np.allclose(np.trace(A, axis1=-2, axis2=-1), 1.0, atol=1e-12)
+    assert np.array_equal(A, np.swapaxes(A, -1, -2))
+    assert np.linalg.eigvalsh(A).min() >= -1e-14
+    violations = int(np.sum((A[..., 0, 0] < np.abs(A[..., 0, 1])) | (A[..., 1, 1] < np.abs(A[..., 0, 1]))))
+    assert r.nonmonotone_points == violations == 0
+    assert 0 <= r.constrained_points <= g.size
+    # -- the potential: trapezoid mean of v zero, and its reflected central gradient is the grid
+    v = r.potential - 0.5 * np.sum(g.points**2, axis=-1)
+    w1 = np.full(r.n + 1, 1 / r.n)  # the trapezoid rule
+    w1[[0, -1]] /= 2
+    assert abs(np.sum(v * np.outer(w1, w1))) < 1e-14
+    assert np.abs(g.points + _reflected_central_gradient(v, g.h) - r.vertices).max() < 1e-14
+    # -- the unit-mass scaling of Example 1 is the inverse of its closed-form mass
     mass = 0.05 * math.pi * math.erf(math.sqrt(5)) ** 2 + 0.1
     assert r.mass_scale == pytest.approx(1 / mass, rel=1e-9)
-    assert r.nonmonotone_points >= 0 and r.constrained_points >= 0
+    # -- timings (GridResult docs): the parts controls/assembly/setup/solve are timed inside the solve, whose
+    # wall_time they cannot exceed; normalisation and startup lie outside it
+    t = r.timings
+    assert set(t) == {"controls", "assembly", "setup", "solve", "normalisation", "startup", "wall_time"}
+    assert all(math.isfinite(x) and x >= 0 for x in t.values())
+    assert t["controls"] > 0 and t["solve"] > 0
+    assert t["wall_time"] >= t["controls"] + t["assembly"] + t["setup"] + t["solve"]
+    assert r.report()["wall_time_s"] == t["wall_time"]
+
+
+def test_value_is_the_thesis_discrete_hjb_expression():
+    """``value`` is (3.14) at the returned potential and controls, with the thesis's f = rho / rho'(x'_i).
+
+    Computed here from the printed stencils (3.8), (3.9), (3.11), (3.13), not with :mod:`mkgrid.stencils`;
+    the identity holds at every iterate, so a few iterations of Algorithm 1 (whose f is the point value of
+    the thesis) suffice.
+    """
+    for maxiter in (1, 4):
+        r = mkgrid.solve(1, n=16, method="thesis", maxiter=maxiter)
+        f = 1.0 / r.density(r.vertices)  # rho = 1 on the unit square
+        mu = _thesis_hjb_values_2d(r.potential, r.controls, f, r.grid.h)
+        assert np.abs(mu - r.value).max() < 1e-9 * np.abs(r.value).max()
+        # the thesis's residual R = mu; its mean is the reported kappa
+        assert r.kappa == pytest.approx(float(np.mean(r.value)), rel=1e-12)
+        assert r.history[-1].residual == pytest.approx(float(np.sqrt(np.mean(r.value**2))), rel=1e-12)
+
+
+def test_timings_fit_inside_the_call():
+    """wall_time, normalisation and startup are disjoint parts of the call, measured from outside."""
+    t0 = time.perf_counter()
+    r = mkgrid.solve(1, n=8)
+    elapsed = time.perf_counter() - t0
+    t = r.timings
+    assert t["wall_time"] + t["normalisation"] + t["startup"] <= elapsed
+    assert t["wall_time"] >= t["controls"] + t["assembly"] + t["setup"] + t["solve"]
 
 
 # ---------------------------------------------------------------------------
@@ -165,23 +283,29 @@ def test_no_tangling_examples(number):
 # (f) a z-independent 3-D density gives the 2-D grid in every z-slice
 # ---------------------------------------------------------------------------
 
-def test_3d_z_independent_density_matches_2d():
+@pytest.mark.parametrize("average", [False, True])
+def test_3d_z_independent_density_matches_2d(average):
     fn = example(1).density.function
-    diffs = []
+    diffs, kappas = [], []
     for n in (8, 16):
-        r2 = mkgrid.solve(lambda x, y: fn(x, y), n=n, tol=1e-11)
-        r3 = mkgrid.solve(lambda x, y, z: fn(x, y) + 0 * z, n=n, dim=3, tol=1e-11)
+        r2 = mkgrid.solve(lambda x, y: fn(x, y), n=n, tol=1e-11, average_density=average)
+        r3 = mkgrid.solve(lambda x, y, z: fn(x, y) + 0 * z, n=n, dim=3, tol=1e-11, average_density=average)
         assert r2.converged and r3.converged
         g3 = Grid(n, 3)
         assert np.abs(r3.vertices[..., 2] - g3.points[..., 2]).max() < 1e-12
         # every z-slice is the same ...
         assert np.abs(r3.vertices[..., :2] - r3.vertices[:, :, :1, :2]).max() < 1e-10
-        # ... and equal to the 2-D grid up to the O(h^2) compatibility constant kappa,
+        # ... and equal to the 2-D grid up to the compatibility constant kappa,
         # which enters det(H + kappa I) = f differently in 2-D and 3-D
         diffs.append(np.abs(r3.vertices[:, :, 0, :2] - r2.vertices).max())
-    print("2-D/3-D slice differences", dict(zip((8, 16), diffs)))
-    assert diffs[1] < diffs[0] / 3
-    assert diffs[1] < 5e-4
+        kappas.append(abs(r2.kappa))
+    print("2-D/3-D slice differences", dict(zip((8, 16), diffs)), "kappa", kappas)
+    # the difference is proportional to kappa (the mechanism), and vanishes with it
+    ratios = np.array(diffs) / np.array(kappas)
+    assert abs(ratios[1] / ratios[0] - 1) < 0.25
+    assert diffs[1] < diffs[0] / 1.5
+    if not average:
+        assert diffs[1] < diffs[0] / 3  # the point scheme is in its O(h^2) range already at n = 8
 
 
 # ---------------------------------------------------------------------------

@@ -21,7 +21,7 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["Grid"]
+__all__ = ["Grid", "reflect_into_box", "refine_cubic"]
 
 
 @dataclass(frozen=True)
@@ -111,6 +111,12 @@ class Grid:
         if self.n % 2 or self.n < 16:
             return None
         return Grid(self.n // 2, self.dim)
+
+
+def reflect_into_box(points: np.ndarray) -> np.ndarray:
+    """Fold points into ``[0, 1]**d`` by even reflection across the faces (the extension the Neumann condition uses)."""
+    x = np.mod(points, 2.0)
+    return np.where(x > 1.0, 2.0 - x, x)
 
 
 def refine_cubic(v: np.ndarray) -> np.ndarray:

@@ -33,13 +33,19 @@ import scipy.sparse.linalg as spla
 
 from .errors import InputError
 
-__all__ = ["LinearSolver", "DirectSolver", "MultigridSolver", "make_linear_solver", "prolongation"]
+__all__ = ["LinearSolver", "LinearSolverError", "DirectSolver", "MultigridSolver", "make_linear_solver",
+           "prolongation"]
 
 log = logging.getLogger(__name__)
 
 
+class LinearSolverError(ArithmeticError):
+    """A linear solve failed: no useful solution (non-finite, or the residual not reduced)."""
+
+
 @dataclass
 class SolverStats:
+    failures: int = 0
     setups: int = 0
     solves: int = 0
     iterations: int = 0
@@ -73,6 +79,9 @@ class DirectSolver:
         def solve(rhs, x0=None, rtol=None):
             t0 = time.perf_counter()
             x = lu.solve(np.asarray(rhs, dtype=float))
+            if not np.all(np.isfinite(x)):
+                self.stats.failures += 1
+                raise LinearSolverError("the LU solve gave non-finite values (a singular matrix)")
             self.stats.solves += 1
             self.stats.solve_time += time.perf_counter() - t0
             return x
@@ -170,32 +179,62 @@ class MultigridSolver:
         A.sort_indices()
         stale = self._last_iterations > 2 * self._built_iterations + 2
         if self._preconditioner is None or not self.reuse or stale:
-            self._preconditioner = self._hierarchy(A).aspreconditioner(cycle="V")
-            self._built_iterations = float("inf")
-            self.stats.setups += 1
-        M = self._preconditioner
+            self._rebuild(A)
+        fresh = [self._built_iterations == float("inf")]
         self.stats.setup_time += time.perf_counter() - t
 
         def solve(rhs, x0=None, rtol=1e-10):
+            """BiCGSTAB to ``rtol``; a failed solve with a reused V-cycle is retried with a fresh one.
+
+            Raises :class:`LinearSolverError` when the result is not finite or the
+            residual is not even halved (a BiCGSTAB breakdown or stagnation);
+            an iteration that stops short of ``rtol`` but below that is an
+            inexact step, logged and returned.
+            """
             t0 = time.perf_counter()
-            count = [0]
-
-            def cb(_):
-                count[0] += 1
-
             b = np.asarray(rhs, dtype=float)
-            x, info = spla.bicgstab(A, b, x0=x0, rtol=rtol, atol=0.0, maxiter=self.maxiter, M=M, callback=cb)
-            if info != 0:
-                log.warning("BiCGSTAB stopped after %d iterations without reaching rtol=%.1e", count[0], rtol)
+            x, count, relres, info = self._bicgstab(A, b, x0, rtol)
+            if info != 0 and not fresh[0]:
+                self._rebuild(A)
+                fresh[0] = True
+                x, more, relres, info = self._bicgstab(A, b, x0, rtol)
+                count += more
             if self._built_iterations == float("inf"):
-                self._built_iterations = count[0]
-            self._last_iterations = count[0]
+                self._built_iterations = count
+            self._last_iterations = count
             self.stats.solves += 1
-            self.stats.iterations += count[0]
+            self.stats.iterations += count
             self.stats.solve_time += time.perf_counter() - t0
+            if not relres <= 0.5:
+                self.stats.failures += 1
+                raise LinearSolverError(f"BiCGSTAB failed: relative residual {relres:.2g} after {count} iterations "
+                                        f"(asked {rtol:.1e})")
+            if info != 0:
+                log.info("BiCGSTAB stopped at relative residual %.2g (asked %.1e) after %d iterations",
+                         relres, rtol, count)
             return x
 
         return solve
+
+    def _rebuild(self, A):
+        self._preconditioner = self._hierarchy(A).aspreconditioner(cycle="V")
+        self._built_iterations = float("inf")
+        self.stats.setups += 1
+
+    def _bicgstab(self, A, b, x0, rtol):
+        count = [0]
+
+        def cb(_):
+            count[0] += 1
+
+        with np.errstate(all="ignore"):
+            x, info = spla.bicgstab(A, b, x0=x0, rtol=rtol, atol=0.0, maxiter=self.maxiter, M=self._preconditioner,
+                                 callback=cb)
+            norm_b = float(np.linalg.norm(b))
+            relres = float(np.linalg.norm(b - A @ x)) / norm_b if norm_b > 0 else 0.0
+        if not np.all(np.isfinite(x)):
+            relres = float("inf")
+        return x, count[0], relres, info
 
 
 LINEAR_SOLVERS = ("auto", "direct", "multigrid")

@@ -16,8 +16,9 @@ from ..errors import InputError
 from ..grid import Grid, refine_cubic
 from ..linalg import make_linear_solver, preload
 from ..stencils import monotone_violations
+from .continuation import continuation
 from .newton import policy_iteration
-from .options import make_options
+from .options import default_tol, make_options
 from .problem import Problem, Timer
 from .result import GridResult
 from .status import Status
@@ -28,24 +29,58 @@ __all__ = ["solve"]
 log = logging.getLogger(__name__)
 
 
-def _run(grid: Grid, density: Density, method: str, opts, timer: Timer, coarse_history: list, level: int = 0,
-         v0: np.ndarray | None = None):
-    problem = Problem(grid, density, timer)
+def _solve_level(grid: Grid, density: Density, opts, v0: np.ndarray, timer: Timer):
+    """Newton from ``v0`` on one grid; where it fails, continuation in the density from the identity."""
+    problem = Problem(grid, density, timer, average=opts.average_density)
     backend = make_linear_solver(opts.linear_solver, grid.n, grid.dim)
-    if method == "thesis":
-        return thesis_algorithm(problem, opts, np.zeros(grid.shape) if v0 is None else v0, backend), backend
-    if v0 is not None:
-        return policy_iteration(problem, opts, v0, backend), backend
-    v0 = np.zeros(grid.shape)
-    if opts.nested:
-        coarse = grid.coarsened()
-        if coarse is not None:
-            out, _ = _run(coarse, density, method, opts, timer, coarse_history, level + 1)
+    out = policy_iteration(problem, opts, v0, backend)
+    if out.converged or out.status is Status.MAX_ITERATIONS or not opts.continuation:
+        return out, backend
+    log.info("n=%d: %s from the initial guess (%s); continuing in the density", grid.n, out.status, out.message)
+    first = f"{out.status} from the initial guess"
+    cont, _ = continuation(grid, density, opts, backend, timer)
+    cont.message = f"{cont.message}; Newton alone: {first}"
+    cont.history = out.history + cont.history
+    return cont, backend
+
+
+def _nested_solve(grid: Grid, density: Density, opts, timer: Timer, coarse_history: list, v0=None):
+    """Coarse-to-fine Newton: every level starts from the cubic interpolation of the next coarser solution.
+
+    The two levels below the finest are solved to the default tolerance of
+    their size (they give the error estimate, :func:`_error_estimate`), the
+    others to ``coarse_tol``.  A level that fails gives the next one no guess
+    (it starts from the identity).
+
+    Returns
+    -------
+    outcome, backend, levels : the finest level's outcome and linear solver, and
+    ``(grid, outcome)`` for every level, coarsest first.
+    """
+    grids = [grid]
+    while v0 is None and opts.nested and grids[-1].coarsened() is not None:
+        grids.append(grids[-1].coarsened())
+    grids.reverse()
+    levels = []
+    v = np.zeros(grids[0].shape) if v0 is None else v0
+    for i, g in enumerate(grids):
+        below = len(grids) - 1 - i
+        tol = opts.tol if below == 0 else max(opts.tol, default_tol(g.n) if below <= 2 else opts.coarse_tol)
+        out, backend = _solve_level(g, density, replace(opts, tol=tol), v, timer)
+        levels.append((g, out))
+        if below:
             coarse_history.extend(out.history)
-            v0 = refine_cubic(out.state.v)
-    if level:
-        opts = replace(opts, tol=max(opts.tol, opts.coarse_tol))
-    return policy_iteration(problem, opts, v0, backend), backend
+            v = refine_cubic(out.state.v) if out.converged else np.zeros(grids[i + 1].shape)
+    return out, backend, levels
+
+
+def _run(grid: Grid, density: Density, method: str, opts, timer: Timer, coarse_history: list,
+         v0: np.ndarray | None = None):
+    if method == "thesis":
+        problem = Problem(grid, density, timer, average=getattr(opts, "average_density", False))
+        backend = make_linear_solver(opts.linear_solver, grid.n, grid.dim)
+        return thesis_algorithm(problem, opts, np.zeros(grid.shape) if v0 is None else v0, backend), backend, []
+    return _nested_solve(grid, density, opts, timer, coarse_history, v0)
 
 
 def _usable(out, st, diagnostics) -> tuple[Status, str]:
@@ -93,7 +128,9 @@ def solve(density=1, *, n: int = 80, dim: int | None = None, method: str = "newt
         instead of :math:`\tfrac12|x|^2` and the coarse-to-fine start.
     **options
         Keyword options of the method (:class:`NewtonOptions`,
-        :class:`ThesisOptions`).
+        :class:`ThesisOptions`).  With ``method="thesis"`` and an example
+        number, the example's :math:`\lambda` parameters
+        (``Example.thesis_options``) are the defaults.
 
     Returns
     -------
@@ -109,6 +146,13 @@ def solve(density=1, *, n: int = 80, dim: int | None = None, method: str = "newt
         else:
             dim = 2
     grid = Grid(n, dim)
+    from ..resources import check_memory  # before anything is allocated (Grid is lazy)
+
+    check_memory(grid.n, grid.dim)
+    if method == "thesis" and isinstance(density, (int, np.integer)) and not isinstance(density, bool):
+        from ..examples import example  # the example's lambda parameters (Tables 4.1-4.6) unless overridden
+
+        options = {**example(int(density)).thesis_options, **options}
     opts = make_options(method, options, grid.n)
     v0 = None
     if initial_potential is not None:
@@ -136,7 +180,7 @@ def solve(density=1, *, n: int = 80, dim: int | None = None, method: str = "newt
     timer = Timer()
     coarse_history: list = []
     t0 = time.perf_counter()
-    out, backend = _run(grid, unit, method, opts, timer, coarse_history, v0=v0)
+    out, backend, levels = _run(grid, unit, method, opts, timer, coarse_history, v0=v0)
     wall = time.perf_counter() - t0
     st = out.state
     v = st.v - float(np.sum(st.v * grid.trapezoid_weights()))

@@ -7,18 +7,39 @@ import time
 
 import numpy as np
 
+from ..linalg import LinearSolverError
 from .options import NewtonOptions
-from .problem import Problem, State, rms
+from .problem import NonFiniteIterate, Problem, State, rms
 from .result import IterationRecord, Outcome
 from .status import Status
 
-__all__ = ["policy_iteration", "NULL_SPACE_SHIFT"]
+__all__ = ["policy_iteration", "NULL_SPACE_SHIFT", "MIN_STEP"]
 
 log = logging.getLogger(__name__)
 
 
+#: smallest step length the backtracking line search tries
+MIN_STEP = 2.0**-10
+#: stagnation: less than this relative decrease of the RMS residual over STAGNATION_WINDOW iterations
+STAGNATION_DECREASE = 0.01
+STAGNATION_WINDOW = 6
+#: without a line search, a residual this many times the initial one counts as divergence
+DIVERGENCE_GROWTH = 1e6
+
+
 def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, backend) -> Outcome:
-    """Newton / policy iteration on the singular Neumann system (methods ``newton``, ``policy``)."""
+    r"""Newton / policy iteration on the singular Neumann system (methods ``newton``, ``policy``).
+
+    Each step solves :math:`K\,\delta v - \delta\kappa\,\mathbf 1 = \kappa - \mu`
+    (:func:`_null_space_step`) and backtracks (Armijo on the RMS of
+    :math:`\mu - \kappa`, step lengths :math:`1, \tfrac12, \dots, 2^{-10}`).
+    The run ends with a :class:`~mkgrid.solvers.status.Status`: converged
+    (max :math:`|\mu-\kappa|` at most ``tol``), line search failed (no step
+    length reduces the residual), stagnated (the RMS residual fell by less than
+    1 % over 6 iterations), linear solver failed, diverged (a non-finite
+    iterate, or without line search a residual :math:`10^6` times the first),
+    or the iteration limit.
+    """
     grid = problem.grid
     st = problem.evaluate(v0)
     kappa = float(np.mean(st.value))
@@ -28,39 +49,59 @@ def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, back
     for it in range(opts.maxiter + 1):
         r = st.value - kappa
         res_max = float(np.max(np.abs(r)))
-        rec = IterationRecord(it, rms(r), res_max, kappa=kappa, grid_n=grid.n)
+        rec = IterationRecord(it, rms(r), res_max, kappa=kappa, grid_n=grid.n, function_evaluations=fevals)
         history.append(rec)
         log.debug("n=%d it=%d |mu-kappa|max=%.3e kappa=%.3e", grid.n, it, res_max, kappa)
+
+        def outcome(status, message, st=st, kappa=kappa, it=it, fevals=fevals):
+            return Outcome(st, kappa, status is Status.CONVERGED, status, message, it, fevals, history)
+
         if res_max <= opts.tol:
-            return Outcome(st, kappa, True, Status.CONVERGED,
-                            f"max |mu - kappa| = {res_max:.2e} <= tol = {opts.tol:.1e} after {it} iterations",
-                            it, fevals, history)
+            return outcome(Status.CONVERGED,
+                           f"max |mu - kappa| = {res_max:.2e} <= tol = {opts.tol:.1e} after {it} iterations")
         if it == opts.maxiter:
             break
+        earlier = history[-1 - STAGNATION_WINDOW].residual if it >= STAGNATION_WINDOW else float("inf")
+        if rec.residual > (1 - STAGNATION_DECREASE) * earlier:
+            return outcome(Status.STAGNATED,
+                           f"the residual stopped decreasing: max |mu - kappa| = {res_max:.2e} > tol = "
+                           f"{opts.tol:.1e} after {it} iterations")
+        if not opts.line_search and rec.residual > DIVERGENCE_GROWTH * history[0].residual:
+            return outcome(Status.DIVERGED, f"the residual grew to {rec.residual:.2e} at iteration {it}")
         # Eisenstat-Walker-type forcing: loose far from the solution, never
         # tighter than what the stopping test needs
         rtol = min(1e-2, max(res_max**2, 0.1 * opts.tol / res_max, 1e-10))
-        dv, dk, y2 = _null_space_step(problem, st, opts, backend, -r.ravel(), rtol, y2)
+        try:
+            dv, dk, y2 = _null_space_step(problem, st, opts, backend, -r.ravel(), rtol, y2)
+        except LinearSolverError as e:
+            return outcome(Status.LINEAR_SOLVER_FAILED, f"iteration {it + 1}: {e}")
+        if not (np.all(np.isfinite(dv)) and np.isfinite(dk)):
+            return outcome(Status.LINEAR_SOLVER_FAILED, f"iteration {it + 1}: the Newton step is not finite")
         dv = dv.reshape(grid.shape)
         step, phi0 = 1.0, rec.residual
         while True:
-            trial = problem.evaluate(st.v + step * dv)
+            try:
+                trial = problem.evaluate(st.v + step * dv)
+                phi = rms(trial.value - (kappa + step * dk))
+            except NonFiniteIterate:
+                trial, phi = None, float("inf")
             fevals += 1
-            k_trial = kappa + step * dk
-            phi = rms(trial.value - k_trial)
-            if not opts.line_search or phi <= (1 - 1e-4 * step) * phi0 or step <= 1 / 64:
+            if not opts.line_search or phi <= (1 - 1e-4 * step) * phi0 or step <= MIN_STEP:
                 break
             step *= 0.5
+        if trial is None or not np.isfinite(phi):
+            return outcome(Status.DIVERGED, f"iteration {it + 1}: the iterate is not finite", fevals=fevals)
+        if opts.line_search and not phi <= (1 - 1e-4 * step) * phi0:
+            return outcome(Status.LINE_SEARCH_FAILED,
+                           f"iteration {it + 1}: no step length down to {MIN_STEP:.1e} reduces the residual "
+                           f"(max |mu - kappa| = {res_max:.2e} > tol = {opts.tol:.1e})", fevals=fevals)
         rec.step = rms(step * dv)
         rec.step_length = step
         rec.function_evaluations = fevals
-        st, kappa = trial, k_trial
-        if not np.all(np.isfinite(st.value)):
-            return Outcome(st, kappa, False, Status.DIVERGED, f"non-finite residual at iteration {it + 1}",
-                            it + 1, fevals, history)
+        st, kappa = trial, kappa + step * dk
     return Outcome(st, kappa, False, Status.MAX_ITERATIONS,
-                    f"no convergence in maxiter = {opts.maxiter} iterations: max |mu - kappa| = {res_max:.2e} "
-                    f"> tol = {opts.tol:.1e}", opts.maxiter, fevals, history)
+                   f"no convergence in maxiter = {opts.maxiter} iterations: max |mu - kappa| = {res_max:.2e} "
+                   f"> tol = {opts.tol:.1e}", opts.maxiter, fevals, history)
 
 
 #: shift of the multigrid variant of the null-space step (operator scale: the

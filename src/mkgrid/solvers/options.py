@@ -48,6 +48,15 @@ class NewtonOptions:
         Backtrack on the RMS residual.
     linear_solver : str
         ``"auto"``, ``"direct"`` or ``"multigrid"``.
+    average_density : bool
+        Use the mean of :math:`\rho'` over the image of each vertex's dual
+        cell in :math:`f` (default) instead of its value at the vertex (the
+        thesis's scheme); see :mod:`mkgrid.averaging`.  The mean keeps the
+        discrete mass balance where the density is not resolved by the grid.
+    continuation : bool
+        Where Newton's method fails from its initial guess on a level, follow
+        the density from uniform to :math:`\rho'` instead
+        (:mod:`mkgrid.solvers.continuation`).
     """
 
     tol: float | None = None
@@ -57,13 +66,15 @@ class NewtonOptions:
     nested: bool = True
     line_search: bool = True
     linear_solver: str = "auto"
+    average_density: bool = True
+    continuation: bool = True
 
     def __post_init__(self):
         if self.tol is not None:
             _check_positive("tol", self.tol)
         _check_positive("coarse_tol", self.coarse_tol)
         _check_positive("maxiter", self.maxiter, integer=True)
-        for name in ("linearize_density", "nested", "line_search"):
+        for name in ("linearize_density", "nested", "line_search", "average_density", "continuation"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise InputError(f"option {name} must be True or False, got {getattr(self, name)!r}")
         if self.linear_solver not in LINEAR_SOLVERS:
@@ -80,8 +91,19 @@ class ThesisOptions:
     lam, lam_amp, lam_damp, lam_max, lam_min : float
         Initial regulariser :math:`\lambda` and its amplification, damping,
         maximum and minimum.
-    tol : float
-        The tolerance of steps 5 and 7 (RMS norms).
+        The defaults are those of Tables 4.1, 4.2, 4.4 and 4.5; Tables 4.3
+        and 4.6 (Examples 3 and 6) use ``lam_min = 10``, which
+        :func:`~mkgrid.solve`, ``mkgrid solve`` and ``mkgrid reproduce`` take
+        from the example (``Example.thesis_options``) when it is named.
+    stopping : str
+        How the thesis's unstated norm and tolerance are read
+        (:data:`~mkgrid.solvers.thesis.STOPPING`): ``"tight"`` (default; RMS
+        norms of :math:`\mathbf R` and :math:`\Delta\mathbf U`, tol
+        :math:`10^{-8}`: runs to the discrete solution) or ``"thesis"`` (the
+        reading closest to the iteration counts of Tables 4.1-4.6; see
+        ``docs/method.md``, "Algorithm 1 as the thesis ran it").
+    tol : float, optional
+        The tolerance of steps 5 and 7; default the preset's.
     maxiter : int
         Most accepted iterations.
     linear_solver : str
@@ -93,11 +115,18 @@ class ThesisOptions:
     lam_damp: float = 0.1
     lam_max: float = 1e6
     lam_min: float = 100.0
-    tol: float = 1e-8
+    stopping: str = "tight"
+    tol: float | None = None
     maxiter: int = 500
     linear_solver: str = "auto"
 
     def __post_init__(self):
+        from .thesis import STOPPING
+
+        if self.stopping not in STOPPING:
+            raise InputError(f"option stopping must be one of {', '.join(STOPPING)}, got {self.stopping!r}")
+        if self.tol is None:
+            object.__setattr__(self, "tol", STOPPING[self.stopping].tol)
         for name in ("lam", "lam_max", "lam_min", "tol"):
             _check_positive(name, getattr(self, name))
         _check_positive("maxiter", self.maxiter, integer=True)
@@ -113,6 +142,12 @@ class ThesisOptions:
         if self.linear_solver not in LINEAR_SOLVERS:
             raise InputError(f"option linear_solver must be one of {', '.join(LINEAR_SOLVERS)}, "
                              f"got {self.linear_solver!r}")
+
+    def reading(self):
+        """The :class:`~mkgrid.solvers.thesis.Reading` of ``stopping``, with this ``tol``."""
+        from .thesis import STOPPING
+
+        return replace(STOPPING[self.stopping], tol=self.tol)
 
 
 METHODS = {"newton": NewtonOptions, "policy": NewtonOptions, "thesis": ThesisOptions}

@@ -7,12 +7,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..averaging import DualCellAverage, central_hessian, extended_density, extended_gradient
 from ..controls import ControlField, optimal_controls
 from ..density import Density
 from ..grid import Grid
-from ..stencils import gradient, operator_coefficients, pattern, second_differences
+from ..stencils import gradient, monotone_violations, operator_coefficients, pattern, second_differences
 
-__all__ = ["State", "Timer", "Problem", "rms"]
+__all__ = ["State", "Timer", "Problem", "NonFiniteIterate", "rms"]
+
+
+class NonFiniteIterate(ArithmeticError):
+    """The iterate (potential or moved vertices) is not finite: a solver failure, never bad input."""
 
 
 @dataclass
@@ -22,6 +27,7 @@ class State:
     v: np.ndarray
     vertices: np.ndarray
     field: ControlField
+    rho: np.ndarray
 
     @property
     def value(self) -> np.ndarray:
@@ -37,41 +43,94 @@ class Timer:
 
 
 class Problem:
-    """Grid, unit-mass density and the fixed stencil pattern."""
+    r"""Grid, unit-mass density and the fixed stencil pattern.
 
-    def __init__(self, grid: Grid, density: Density, timer: Timer | None = None):
+    Parameters
+    ----------
+    grid : Grid
+    density : Density
+        The unit-mass density :math:`\rho'`.
+    timer : Timer, optional
+    average : bool
+        Evaluate :math:`f = 1/\bar\rho` with the mean of :math:`\rho'` over the
+        image of each vertex's dual cell (:mod:`mkgrid.averaging`) instead of
+        the point value :math:`1/\rho'(x'_i)` of the thesis.
+    """
+
+    def __init__(self, grid: Grid, density: Density, timer: Timer | None = None, *, average: bool = False):
         self.grid = grid
         self.density = density
         self.pattern = pattern(grid)
         self.timer = timer or Timer()
         self.pin = int(np.ravel_multi_index((grid.n // 2,) * grid.dim, grid.shape))
+        self.averager = DualCellAverage(grid, density) if average else None
 
     def evaluate(self, v: np.ndarray) -> State:
+        r"""The discrete HJB value :math:`\mu` and the optimal controls at potential ``v``."""
         t = time.perf_counter()
         h = self.grid.h
+        if not np.all(np.isfinite(v)):
+            raise NonFiniteIterate("the potential has non-finite values")
         vertices = self.grid.points + gradient(v, h)
-        rho = self.density(np.clip(vertices, 0.0, 1.0))
-        if not np.all(np.isfinite(rho) & (rho > 0)):
-            self.density.check_values(rho, np.clip(vertices, 0.0, 1.0), " (a moved vertex)")
-        f = 1.0 / rho
         diag, cp, cm = second_differences(v, h)
-        field = optimal_controls(diag, cp, cm, f)
+        if self.averager is not None:
+            rho = self.averager(vertices, central_hessian(diag, cp, cm)).value
+        else:
+            rho = extended_density(self.density, vertices)
+        if not np.all(np.isfinite(rho) & (rho > 0)):
+            self.density.check_values(rho, vertices, " (near a moved vertex)")
+        field = optimal_controls(diag, cp, cm, 1.0 / rho)
         self.timer.controls += time.perf_counter() - t
-        return State(v, vertices, field)
+        return State(v, vertices, field, rho)
+
+    def _linearisation(self, state: State):
+        r"""Drift :math:`-\beta` and control correction :math:`C`: the dependence of :math:`\bar\rho` on
+        :math:`\nabla u` and :math:`\bar H`.
+
+        :math:`\partial\mu/\partial\bar\rho = -s/\bar\rho` with
+        :math:`s = (\det A f)^{1/d}`, so
+        :math:`\beta = (s/\bar\rho)\,\partial\bar\rho/\partial x'` and
+        :math:`C = (s/\bar\rho)\,\partial\bar\rho/\partial\bar H` (symmetrised).
+        """
+        grid = self.grid
+        weight = state.field.source / grid.dim / state.rho
+        if self.averager is not None:
+            H = central_hessian(*second_differences(state.v, grid.h))
+            dual = self.averager(state.vertices, H, derivatives=True)
+            grad, dH = dual.gradient, dual.hessian_derivative
+            C = weight[..., None, None] * 0.5 * (dH + np.swapaxes(dH, -1, -2))
+        else:
+            # a quarter-cell central difference: accurate for smooth densities
+            # and bounded by ~jump/h where the density jumps (Example 6)
+            grad = extended_gradient(self.density, state.vertices, grid.h / 4)
+            C = None
+        beta = weight[..., None] * grad
+        for k in range(grid.dim):
+            beta[..., k] = np.where(grid.boundary_normal_mask(k), 0.0, beta[..., k])
+        return -beta, C
+
+    @staticmethod
+    def _monotone_sum(A: np.ndarray, C: np.ndarray | None) -> np.ndarray:
+        """``A + t C`` with the largest ``t`` in (1, 1/2, 1/4, 0) that keeps the stencil monotone at each vertex."""
+        if C is None:
+            return A
+        out = A.copy()
+        todo = np.ones(A.shape[:-2], dtype=bool)
+        for t in (1.0, 0.5, 0.25):
+            trial = A + t * C
+            ok = todo & ~monotone_violations(trial) & np.all(np.diagonal(trial, axis1=-2, axis2=-1) > 0, axis=-1)
+            out[ok] = trial[ok]
+            todo &= ~ok
+        return out
 
     def matrix(self, state: State, *, drift: bool = False, shift: float = 0.0, pin: bool = False):
         """Assembled :math:`L_A` (+ the density linearisation) + ``shift`` I; ``pin`` doubles the pinned diagonal."""
         t = time.perf_counter()
-        c = None
+        c, controls = None, state.field.controls
         if drift:
-            # a quarter-cell central difference: accurate for smooth densities
-            # and bounded by ~jump/h where the density jumps (Example 6)
-            beta = (state.field.source / self.grid.dim)[..., None] * self.density.log_gradient(
-                np.clip(state.vertices, 0.0, 1.0), step=self.grid.h / 4)
-            for k in range(self.grid.dim):
-                beta[..., k] = np.where(self.grid.boundary_normal_mask(k), 0.0, beta[..., k])
-            c = -beta
-        coef = operator_coefficients(state.field.controls, self.grid.h, c, scheme="hybrid")
+            c, C = self._linearisation(state)
+            controls = self._monotone_sum(controls, C)
+        coef = operator_coefficients(controls, self.grid.h, c, scheme="hybrid")
         K = self.pattern.assemble(coef)
         if shift:
             K.data[self.pattern.diagonal] += shift

@@ -1,0 +1,233 @@
+r"""The density seen by a vertex: its mean over the image of the vertex's dual cell.
+
+The thesis samples :math:`f = \rho/\rho'(x'_i)` at the moved vertex.  That is a
+one-point quadrature of the mass equation over the vertex's dual cell
+:math:`D_i` (the box of half-cells around it):
+
+.. math::
+
+    \int_{\nabla u(D_i)} \rho'\,dx' = |D_i| \quad\Longleftrightarrow\quad
+    \det D^2u \;\bar\rho_i = 1, \qquad
+    \bar\rho_i = \frac{1}{|\nabla u(D_i)|}\int_{\nabla u(D_i)} \rho' .
+
+Where ρ′ changes little over the image of a cell the two agree to
+:math:`O(h^2)`; where it does not (contrast 10²–10⁴, layers thinner than the
+image of a cell, densities that fall steeply towards a face), the point value
+can be wrong by an O(1) factor and, summed over the grid, the discrete mass
+balance fails by O(1): the compatibility constant κ of the singular Neumann
+system becomes large, and since it enters as :math:`\det(H + \kappa I) = f` it
+lets :math:`H` lose its positivity -- the grid folds although every equation is
+met.  (Measured: ``1 + 200 x`` at N = 32 gave κ = 0.44 and 992 of 1024 cells
+tangled with the point value; κ = -8·10⁻⁴ and no tangle with the mean.)
+
+Here :math:`\bar\rho_i` is the mean of ρ′ over the parallelepiped
+:math:`x'_i + h\,\bar H_i\,\xi`, :math:`\xi \in [-\tfrac12,\tfrac12]^d`
+(:math:`[0,\tfrac12]` or :math:`[-\tfrac12, 0]` along the normal of a face:
+the dual cell of a boundary vertex is cut in half there), by the tensor
+two-point Gauss rule, exact for cubic densities.  :math:`\bar H` is the
+central-difference Hessian (the mean of the two cross stencils), so the
+region does not depend on the stencil choice.  In one dimension the region is
+exactly the image of the dual cell, the sum of the discrete equations
+telescopes to the total mass, and κ vanishes up to the quadrature error.
+
+Outside the box ρ′ is extended by even reflection across each face, the
+extension that matches the reflected potential (a point that left the box is a
+folded grid, seen as such by :mod:`mkgrid.diagnostics`).
+
+Derivatives for the Newton step
+-------------------------------
+With :math:`q = x' + h\bar H\xi`,
+:math:`\partial\bar\rho/\partial x' = \overline{\nabla\rho'}` and
+:math:`\partial\bar\rho/\partial \bar H_{kl} = h\,\overline{\partial_k\rho'\,\xi_l}`
+(bars: the same Gauss means).  Gradients of ρ′ are central differences of the
+reflected density with a quarter-cell step (a density's own ``gradient`` method
+is used where it has one).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import product
+
+import numpy as np
+
+from .grid import Grid, reflect_into_box
+
+__all__ = ["DualCellAverage", "DualCellDensity", "central_hessian", "extended_density", "extended_gradient"]
+
+_T = 0.5 / np.sqrt(3.0)  # two-point Gauss nodes on [-1/2, 1/2]
+
+
+def extended_density(density, points: np.ndarray) -> np.ndarray:
+    """ρ′ at ``points`` (shape ``(..., d)``), extended outside the unit box by even reflection."""
+    return density(reflect_into_box(points))
+
+
+def extended_gradient(density, points: np.ndarray, step: float) -> np.ndarray:
+    """∇ρ′ of the reflected extension: the density's own ``gradient`` if it has one, else central differences."""
+    if hasattr(density, "gradient"):
+        inside = reflect_into_box(points)
+        sign = np.where(np.mod(np.floor(points), 2.0) == 0.0, 1.0, -1.0)  # reflection flips the derivative
+        return sign * density.gradient(inside)
+    out = np.empty(points.shape)
+    for k in range(points.shape[-1]):
+        up, down = points.copy(), points.copy()
+        up[..., k] += step
+        down[..., k] -= step
+        out[..., k] = (extended_density(density, up) - extended_density(density, down)) / (2 * step)
+    return out
+
+
+def central_hessian(diag: np.ndarray, cross_plus: np.ndarray, cross_minus: np.ndarray) -> np.ndarray:
+    r""":math:`\bar H = I + D^2_h v` with the mean of the two cross stencils (the 9-/19-point central Hessian)."""
+    d = diag.shape[-1]
+    H = np.empty(diag.shape[:-1] + (d, d))
+    p = 0
+    for k in range(d):
+        H[..., k, k] = 1.0 + diag[..., k]
+        for l in range(k + 1, d):
+            H[..., k, l] = H[..., l, k] = 0.5 * (cross_plus[..., p] + cross_minus[..., p])
+            p += 1
+    return H
+
+
+def _limiter(delta: np.ndarray, delta0: float) -> tuple[np.ndarray, np.ndarray]:
+    """g(delta) = delta^3 / (delta^2 + delta0^2) and its derivative."""
+    d2, e2 = delta * delta, delta0 * delta0
+    den = d2 + e2
+    return delta * d2 / den, d2 * (d2 + 3 * e2) / (den * den)
+
+
+def _offsets(H: np.ndarray, xi: list[np.ndarray], h: float) -> np.ndarray:
+    """``h H xi`` for per-axis node values ``xi`` broadcastable against ``H[..., 0, 0]``."""
+    out = 0.0
+    for l, x in enumerate(xi):
+        out = out + h * H[..., :, l] * x[..., None]
+    return out
+
+
+@dataclass
+class DualCellDensity:
+    r"""The density of every vertex's dual cell and, optionally, its derivatives.
+
+    Attributes
+    ----------
+    value : ndarray, shape ``grid.shape``
+        :math:`\rho_i`.
+    gradient : ndarray, shape ``grid.shape + (d,)``, or None
+        :math:`\partial\rho_i/\partial x'_i`.
+    hessian_derivative : ndarray, shape ``grid.shape + (d, d)``, or None
+        :math:`\partial\rho_i/\partial\bar H_{kl}` (not symmetrised).
+    averaged : int
+        Vertices where the mean dominates (:math:`|\delta| > \delta_0`): the
+        density is not resolved by the grid there.
+    """
+
+    value: np.ndarray
+    gradient: np.ndarray | None
+    hessian_derivative: np.ndarray | None
+    averaged: int
+
+
+class DualCellAverage:
+    r"""The density of each vertex's dual cell: point value where resolved, mean where not.
+
+    :math:`\rho_i = \rho_c + g(\delta)\,\bar\rho`, with :math:`\rho_c` the
+    value at the centroid of the image of the dual cell (the moved vertex
+    inside the box, a quarter cell inwards on a face), :math:`\bar\rho` the
+    two-point Gauss mean over the image, :math:`\delta = 1 - \rho_c/\bar\rho`
+    and :math:`g(\delta) = \delta^3/(\delta^2 + \delta_0^2)`: the centroid value
+    up to :math:`O(\delta^3)` where the two rules agree (a resolved density),
+    the mean where they do not, smooth in between.
+
+    The Gauss mean costs :math:`2^d` density evaluations, so it is computed
+    only where it can matter: where the second differences of
+    :math:`\rho_c` across neighbouring vertices -- the leading term of
+    :math:`\bar\rho - \rho_c` -- reach ``screen`` times :math:`\delta_0`
+    (and at their neighbours).  Elsewhere :math:`|g| < 10^{-4}\delta_0`.
+
+    Parameters
+    ----------
+    grid : Grid
+    density : Density
+        The unit-mass density ρ′.
+    delta0 : float
+        Relative disagreement of the two rules at which the mean takes half the weight.
+    screen : float
+        Fraction of ``delta0`` below which the Gauss mean is not computed.
+    """
+
+    def __init__(self, grid: Grid, density, delta0: float = 0.3, screen: float = 0.05):
+        self.grid = grid
+        self.density = density
+        self.delta0 = delta0
+        self.screen = screen
+        n = grid.n
+        gauss = np.tile([-_T, _T], (n + 1, 1))
+        gauss[0] = 0.25 + 0.5 * np.array([-_T, _T])
+        gauss[-1] = -0.25 + 0.5 * np.array([-_T, _T])
+        self._gauss = gauss
+        centroid = np.zeros(n + 1)
+        centroid[0], centroid[-1] = 0.25, -0.25
+        self._centroid = []
+        for k in range(grid.dim):
+            shape = [1] * grid.dim
+            shape[k] = n + 1
+            self._centroid.append(centroid.reshape(shape))
+
+    def _screened(self, rho_c: np.ndarray) -> np.ndarray:
+        """Flat indices of the vertices where the Gauss mean is computed."""
+        pad = np.pad(rho_c, 1, mode="reflect")
+        centre = tuple(slice(1, -1) for _ in range(rho_c.ndim))
+        indicator = np.zeros(rho_c.shape)
+        for k in range(rho_c.ndim):
+            up = list(centre)
+            down = list(centre)
+            up[k], down[k] = slice(2, None), slice(0, -2)
+            indicator += pad[tuple(up)] + pad[tuple(down)] - 2 * rho_c
+        mask = np.abs(indicator) > 24 * self.screen * self.delta0 * rho_c
+        if mask.any():
+            grown = np.pad(mask, 1, mode="edge")
+            for k in range(mask.ndim):
+                up = [slice(1, -1)] * mask.ndim
+                down = [slice(1, -1)] * mask.ndim
+                up[k], down[k] = slice(2, None), slice(0, -2)
+                mask = mask | grown[tuple(up)] | grown[tuple(down)]
+        return np.flatnonzero(mask)
+
+    def __call__(self, vertices: np.ndarray, H: np.ndarray, *, derivatives: bool = False) -> DualCellDensity:
+        r"""The density of every vertex's dual cell at moved vertices ``vertices`` and central Hessians ``H``."""
+        grid, h, d = self.grid, self.grid.h, self.grid.dim
+        centroids = vertices + _offsets(H, self._centroid, h)
+        rho = extended_density(self.density, centroids)
+        grad = dH = None
+        if derivatives:
+            grad = extended_gradient(self.density, centroids, h / 4)
+            dH = h * grad[..., :, None] * np.stack(np.broadcast_arrays(*self._centroid), axis=-1)[..., None, :]
+        screened = self._screened(rho)
+        if screened.size == 0:
+            return DualCellDensity(rho, grad, dH, 0)
+        idx = np.unravel_index(screened, grid.shape)
+        V = vertices.reshape(-1, d)[screened]
+        HS = H.reshape(-1, d, d)[screened]
+        mean, g_mean, dH_mean = 0.0, 0.0, 0.0
+        for q in product(range(2), repeat=d):
+            xi = [self._gauss[idx[k], q[k]] for k in range(d)]
+            p = V + _offsets(HS, xi, h)
+            mean = mean + extended_density(self.density, p)
+            if derivatives:
+                g = extended_gradient(self.density, p, h / 4)
+                g_mean = g_mean + g
+                dH_mean = dH_mean + h * g[:, :, None] * np.stack(xi, axis=-1)[:, None, :]
+        scale = 1.0 / 2**d
+        mean = mean * scale
+        centre = rho.reshape(-1)[screened]
+        delta = 1.0 - centre / mean
+        g_of, dg = _limiter(delta, self.delta0)
+        rho.reshape(-1)[screened] = centre + g_of * mean
+        if derivatives:
+            a_c, a_m = 1.0 - dg, g_of + dg * centre / mean
+            flat_g, flat_dH = grad.reshape(-1, d), dH.reshape(-1, d, d)
+            flat_g[screened] = a_c[:, None] * flat_g[screened] + a_m[:, None] * g_mean * scale
+            flat_dH[screened] = a_c[:, None, None] * flat_dH[screened] + a_m[:, None, None] * dH_mean * scale
+        return DualCellDensity(rho, grad, dH, int(np.sum(np.abs(delta) > self.delta0)))
