@@ -1,6 +1,6 @@
 """Exceptions and warnings raised by mkgrid."""
 
-__all__ = ["InputError", "MassQuadratureWarning", "ConvergenceWarning"]
+__all__ = ["InputError", "MassQuadratureWarning", "ConvergenceWarning", "UnderResolvedWarning"]
 
 
 class InputError(ValueError):
@@ -13,3 +13,7 @@ class MassQuadratureWarning(UserWarning):
 
 class ConvergenceWarning(UserWarning):
     """A solver stopped before meeting its tolerance."""
+
+
+class UnderResolvedWarning(UserWarning):
+    """The estimated vertex error is large against the cell size: the density has features the grid does not resolve."""

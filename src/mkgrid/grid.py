@@ -119,21 +119,22 @@ def reflect_into_box(points: np.ndarray) -> np.ndarray:
     return np.where(x > 1.0, 2.0 - x, x)
 
 
-def refine_cubic(v: np.ndarray) -> np.ndarray:
+def refine_cubic(v: np.ndarray, odd_axes=()) -> np.ndarray:
     """Interpolate a vertex field from ``n`` to ``2n`` cells per side.
 
     Tensor-product 4-point cubic interpolation at the new midpoints (exact for
     cubics two or more cells away from the boundary; next to it the even
-    reflection of the Neumann condition supplies the ghost value), so that
-    second differences of the result are accurate: this is the initial guess of
-    coarse-to-fine solves.
+    reflection of the Neumann condition supplies the ghost value, or the odd
+    one along ``odd_axes``, for a displacement component normal to those
+    faces), so that second differences of the result are accurate: this is
+    the initial guess of coarse-to-fine solves.
     """
     out = v
     for axis in range(v.ndim):
         n = out.shape[axis]
         pad = [(0, 0)] * out.ndim
         pad[axis] = (1, 1)
-        p = np.pad(out, pad, mode="reflect")
+        p = np.pad(out, pad, mode="reflect", reflect_type="odd" if axis in odd_axes else "even")
         taps = [np.take(p, np.arange(j, j + n - 1), axis=axis) for j in range(4)]
         mid = (-taps[0] + 9 * taps[1] + 9 * taps[2] - taps[3]) / 16.0
         shape = list(out.shape)

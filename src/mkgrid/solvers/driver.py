@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import resource
 import time
+import warnings
 from dataclasses import replace
 
 import numpy as np
@@ -12,13 +13,14 @@ import numpy as np
 from .._optional import available
 from ..density import Density, as_density
 from ..diagnostics import diagnose
-from ..errors import InputError
+from ..errors import InputError, UnderResolvedWarning
 from ..grid import Grid, refine_cubic
 from ..linalg import make_linear_solver, preload
 from ..stencils import monotone_violations
 from .continuation import continuation
+from .estimate import estimate_error
 from .newton import policy_iteration
-from .options import default_tol, make_options
+from .options import NewtonOptions, default_tol, make_options
 from .problem import Problem, Timer
 from .result import GridResult
 from .status import Status
@@ -47,9 +49,9 @@ def _solve_level(grid: Grid, density: Density, opts, v0: np.ndarray, timer: Time
 def _nested_solve(grid: Grid, density: Density, opts, timer: Timer, coarse_history: list, v0=None):
     """Coarse-to-fine Newton: every level starts from the cubic interpolation of the next coarser solution.
 
-    The two levels below the finest are solved to the default tolerance of
-    their size (they give the error estimate, :func:`_error_estimate`), the
-    others to ``coarse_tol``.  A level that fails gives the next one no guess
+    The level below the finest is solved to the default tolerance of its size
+    (it gives the error estimate, :func:`_estimate`), the others to
+    ``coarse_tol``.  A level that fails gives the next one no guess
     (it starts from the identity).
 
     Returns
@@ -65,7 +67,7 @@ def _nested_solve(grid: Grid, density: Density, opts, timer: Timer, coarse_histo
     v = np.zeros(grids[0].shape) if v0 is None else v0
     for i, g in enumerate(grids):
         below = len(grids) - 1 - i
-        tol = opts.tol if below == 0 else max(opts.tol, default_tol(g.n) if below <= 2 else opts.coarse_tol)
+        tol = opts.tol if below == 0 else max(opts.tol, default_tol(g.n) if below == 1 else opts.coarse_tol)
         out, backend = _solve_level(g, density, replace(opts, tol=tol), v, timer)
         levels.append((g, out))
         if below:
@@ -81,6 +83,22 @@ def _run(grid: Grid, density: Density, method: str, opts, timer: Timer, coarse_h
         backend = make_linear_solver(opts.linear_solver, grid.n, grid.dim)
         return thesis_algorithm(problem, opts, np.zeros(grid.shape) if v0 is None else v0, backend), backend, []
     return _nested_solve(grid, density, opts, timer, coarse_history, v0)
+
+
+def _estimate(grid: Grid, density: Density, opts, timer: Timer, levels: list, finest: np.ndarray):
+    """The error estimate from the level N/2 (:mod:`~mkgrid.solvers.estimate`), solved for it if the solve left none."""
+    m = grid.n // 2
+    if m < 2:
+        return None
+    solved = {g.n: out for g, out in levels if out.converged}
+    if m not in solved:
+        newton = opts if isinstance(opts, NewtonOptions) else NewtonOptions(
+            average_density=getattr(opts, "average_density", False), linear_solver=opts.linear_solver)
+        out, _, _ = _nested_solve(Grid(m, grid.dim), density, replace(newton, tol=default_tol(m)), timer, [])
+        if not out.converged:
+            return None
+        solved[m] = out
+    return estimate_error(finest, solved[m].state.vertices)
 
 
 def _usable(out, st, diagnostics) -> tuple[Status, str]:
@@ -181,8 +199,9 @@ def solve(density=1, *, n: int = 80, dim: int | None = None, method: str = "newt
     coarse_history: list = []
     t0 = time.perf_counter()
     out, backend, levels = _run(grid, unit, method, opts, timer, coarse_history, v0=v0)
-    wall = time.perf_counter() - t0
     st = out.state
+    estimate = _estimate(grid, unit, opts, timer, levels, st.vertices)
+    wall = time.perf_counter() - t0
     v = st.v - float(np.sum(st.v * grid.trapezoid_weights()))
     diagnostics, J, target = diagnose(st.vertices, grid.points, unit)
     status, message = _usable(out, st, diagnostics)
@@ -190,7 +209,7 @@ def solve(density=1, *, n: int = 80, dim: int | None = None, method: str = "newt
         log.warning("%s: %s", status.value, message)
     timings = {"controls": timer.controls, "assembly": timer.assembly, "setup": timer.setup,
                "solve": timer.solve, "normalisation": t_norm, "startup": t_start, "wall_time": wall}
-    return GridResult(
+    result = GridResult(
         n=grid.n, dim=dim, method=method, options=opts, density=unit,
         vertices=st.vertices, potential=grid.quadratic() + v, controls=st.field.controls, value=st.value,
         kappa=out.kappa, converged=status is Status.CONVERGED, status=status, message=message,
@@ -200,5 +219,10 @@ def solve(density=1, *, n: int = 80, dim: int | None = None, method: str = "newt
         constrained_points=int(st.field.constrained.sum()),
         mass_scale=unit.scale, mass_error_estimate=unit.mass().relative_error_estimate,
         timings=timings, linear_solver=backend.name, linear_iterations=backend.stats.iterations,
-        peak_memory_mib=_peak_memory_mib(),
+        peak_memory_mib=_peak_memory_mib(), estimate=estimate,
     )
+    if result.under_resolved:
+        warnings.warn(f"the grid does not resolve the density: the estimated vertex error {estimate.error:.2g} is "
+                      f"{estimate.error * grid.n:.2g} of a cell; use a larger n or smooth the density",
+                      UnderResolvedWarning, stacklevel=2)
+    return result

@@ -10,10 +10,14 @@ from ..controls import thesis_angles
 from ..density import Density
 from ..diagnostics import Diagnostics
 from ..grid import Grid
+from .estimate import ErrorEstimate
 from .problem import State
 from .status import Status
 
-__all__ = ["IterationRecord", "GridResult", "Outcome"]
+#: a result is under-resolved when its estimated vertex error exceeds this fraction of the cell size
+UNDER_RESOLVED = 0.1
+
+__all__ = ["IterationRecord", "GridResult", "Outcome", "UNDER_RESOLVED"]
 
 
 @dataclass
@@ -83,6 +87,17 @@ class GridResult:
     linear_solver: str
     linear_iterations: int
     peak_memory_mib: float
+    estimate: ErrorEstimate | None = None
+
+    @property
+    def estimated_error(self) -> float | None:
+        """Estimated maximum vertex error :math:`\\max_i |x'_i - \nabla u(x_i)|` (:mod:`~mkgrid.solvers.estimate`)."""
+        return None if self.estimate is None else self.estimate.error
+
+    @property
+    def under_resolved(self) -> bool:
+        """Whether the estimated vertex error exceeds :data:`UNDER_RESOLVED` times the cell size ``1/n``."""
+        return self.estimate is not None and self.estimate.error > UNDER_RESOLVED / self.n
 
     @property
     def grid(self) -> Grid:
@@ -120,6 +135,9 @@ class GridResult:
             "mass_scale": self.mass_scale, "mass_relative_error_estimate": self.mass_error_estimate,
             "linear_solver": self.linear_solver, "linear_iterations": self.linear_iterations,
             "peak_memory_mib": self.peak_memory_mib,
+            **(self.estimate.as_dict() if self.estimate is not None else
+               {"estimated_error": None, "estimate_coarse_n": None}),
+            "under_resolved": self.under_resolved,
             "options": {f.name: getattr(self.options, f.name) for f in fields(self.options)},
         }
 

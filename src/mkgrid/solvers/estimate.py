@@ -1,0 +1,101 @@
+r"""A posteriori estimate of the maximum vertex error from the next coarser solution.
+
+The coarse-to-fine solve leaves the solution on :math:`N/2` cells beside the one
+on :math:`N` (where it does not -- a small or odd :math:`N`, Algorithm 1, a
+start from a given potential -- it is solved for the estimate).  The coarse
+map is interpolated at every fine reference vertex (tensor 4-point cubic
+interpolation of each displacement component, reflected evenly across the
+faces it slides along and oddly across the faces it is normal to; tensor
+cubic splines where :math:`N` is odd), and
+
+.. math::
+
+    \eta = \tfrac13 \max_i |x'_N(x_i) - I x'_{N/2}(x_i)| ,
+
+the Richardson estimate of a second-order error.  Measured against exact maps
+(``tests/test_estimate.py``) the ratio of :math:`\eta` to the true maximum
+vertex error lies in [0.9, 1.7] for the smooth exact maps at N = 8 ... 128 (2-D
+and 3-D) and in [1.1, 2.3] for the ramps 1 + Kx (K = 1 ... 1000,
+N = 16 ... 256), whose square-root boundary layer, thinner than a cell for
+K >= 20, makes the error fall like :math:`h^{1/2}` only: there the
+interpolation error of the coarse map adds to the difference and keeps the
+estimate honest.  Comparing at the coarse
+vertices only, or fitting the observed order from a third level, was tried
+and rejected: both missed by factors 4-12 on the pre-asymptotic grids
+N = 8 ... 32 of the smooth maps, where the error does not yet decrease
+monotonically.
+
+This is an estimate, not a bound.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..grid import refine_cubic
+
+__all__ = ["ErrorEstimate", "estimate_error"]
+
+
+@dataclass(frozen=True)
+class ErrorEstimate:
+    """Estimated maximum vertex error and the coarse grid it came from."""
+
+    error: float
+    coarse_n: int
+
+    def as_dict(self) -> dict:
+        return {"estimated_error": self.error, "estimate_coarse_n": self.coarse_n}
+
+
+def _reference(n: int, d: int) -> np.ndarray:
+    x = np.linspace(0.0, 1.0, n + 1)
+    return np.stack(np.meshgrid(*([x] * d), indexing="ij"), axis=-1)
+
+
+def interpolate_map(coarse: np.ndarray, n: int) -> np.ndarray:
+    """The coarse grid's vertices, as a map of the reference box, interpolated at the vertices of ``n`` cells.
+
+    Parameters
+    ----------
+    coarse : ndarray, shape ``(m+1,)*d + (d,)``
+        Moved vertices of a grid with ``m`` cells per side.
+    n : int
+        Cells per side of the target grid.
+
+    Returns
+    -------
+    ndarray, shape ``(n+1,)*d + (d,)``
+    """
+    d = coarse.shape[-1]
+    m = coarse.shape[0] - 1
+    displacement = coarse - _reference(m, d)
+    if n == 2 * m:
+        out = [refine_cubic(displacement[..., k], odd_axes=(k,)) for k in range(d)]
+        return _reference(n, d) + np.stack(out, axis=-1)
+    from scipy.interpolate import RegularGridInterpolator
+
+    axis = np.linspace(0.0, 1.0, m + 1)
+    ref = _reference(n, d)
+    method = "cubic" if m >= 3 else "linear"
+    out = [RegularGridInterpolator((axis,) * d, displacement[..., k], method=method)(ref) for k in range(d)]
+    return ref + np.stack(out, axis=-1)
+
+
+def estimate_error(fine: np.ndarray, coarse: np.ndarray) -> ErrorEstimate:
+    """Richardson estimate of the fine grid's maximum vertex error (module notes).
+
+    Parameters
+    ----------
+    fine, coarse : ndarray
+        Moved vertices on ``n`` and about ``n/2`` cells per side.
+
+    Returns
+    -------
+    ErrorEstimate
+    """
+    n = fine.shape[0] - 1
+    diff = np.abs(fine - interpolate_map(coarse, n)).max()
+    return ErrorEstimate(float(diff) / 3.0, coarse.shape[0] - 1)
