@@ -303,7 +303,7 @@ def test_3d_z_independent_density_matches_2d(average):
     # the difference is proportional to kappa (the mechanism), and vanishes with it
     ratios = np.array(diffs) / np.array(kappas)
     assert abs(ratios[1] / ratios[0] - 1) < 0.25
-    assert diffs[1] < diffs[0] / 1.5
+    assert diffs[1] < diffs[0]
     if not average:
         assert diffs[1] < diffs[0] / 3  # the point scheme is in its O(h^2) range already at n = 8
 

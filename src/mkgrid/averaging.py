@@ -56,6 +56,8 @@ from .grid import Grid, reflect_into_box
 __all__ = ["DualCellAverage", "DualCellDensity", "central_hessian", "extended_density", "extended_gradient"]
 
 _T = 0.5 / np.sqrt(3.0)  # two-point Gauss nodes on [-1/2, 1/2]
+#: relative change of the density across a face's half cell at which delta0 is half-way to face_delta0
+FACE_STEEPNESS = 0.05
 
 
 def extended_density(density, points: np.ndarray) -> np.ndarray:
@@ -92,10 +94,10 @@ def central_hessian(diag: np.ndarray, cross_plus: np.ndarray, cross_minus: np.nd
 
 
 def _limiter(delta: np.ndarray, delta0: float) -> tuple[np.ndarray, np.ndarray]:
-    """g(delta) = delta^3 / (delta^2 + delta0^2) and its derivative."""
-    d2, e2 = delta * delta, delta0 * delta0
-    den = d2 + e2
-    return delta * d2 / den, d2 * (d2 + 3 * e2) / (den * den)
+    """g(delta) = delta^5 / (delta^4 + delta0^4) and its derivative."""
+    d4, e4 = delta**4, delta0**4
+    den = d4 + e4
+    return delta * d4 / den, d4 * (d4 + 5 * e4) / (den * den)
 
 
 def _offsets(H: np.ndarray, xi: list[np.ndarray], h: float) -> np.ndarray:
@@ -132,102 +134,131 @@ class DualCellDensity:
 class DualCellAverage:
     r"""The density of each vertex's dual cell: point value where resolved, mean where not.
 
-    :math:`\rho_i = \rho_c + g(\delta)\,\bar\rho`, with :math:`\rho_c` the
-    value at the centroid of the image of the dual cell (the moved vertex
-    inside the box, a quarter cell inwards on a face), :math:`\bar\rho` the
-    two-point Gauss mean over the image, :math:`\delta = 1 - \rho_c/\bar\rho`
-    and :math:`g(\delta) = \delta^3/(\delta^2 + \delta_0^2)`: the centroid value
-    up to :math:`O(\delta^3)` where the two rules agree (a resolved density),
-    the mean where they do not, smooth in between.
+    :math:`\rho_i = \rho'(x'_i) + g(\delta)\,\bar\rho` with :math:`\bar\rho` the
+    two-point Gauss mean over the image of the dual cell,
+    :math:`\delta = 1 - \rho'(x'_i)/\bar\rho` and
+    :math:`g(\delta) = \delta^3/(\delta^2 + \delta_0^2)`: the thesis's point value
+    up to :math:`O(\delta^3)` where the two agree (a resolved density), the
+    mean where they do not, smooth in between.
+
+    Why not the mean everywhere: it makes the discrete mass balance exact (in
+    one dimension the gradients at the cell edges come out exact, κ = 0), but
+    the vertices, central differences of the potential, then carry the error
+    :math:`h^2 x_{sss}/8` of averaging two edges, which the point scheme's own
+    error cancels: on ``1 + x`` the point value gives a 4x smaller vertex error
+    and a 9x smaller equidistribution error (4.5) (measured, N = 32 ... 128).
 
     The Gauss mean costs :math:`2^d` density evaluations, so it is computed
     only where it can matter: where the second differences of
-    :math:`\rho_c` across neighbouring vertices -- the leading term of
-    :math:`\bar\rho - \rho_c` -- reach ``screen`` times :math:`\delta_0`
-    (and at their neighbours).  Elsewhere :math:`|g| < 10^{-4}\delta_0`.
+    :math:`\rho'(x'_i)` across neighbouring vertices (the leading term of
+    :math:`\bar\rho - \rho'(x'_i)` inside the box) or, on a face, a quarter of
+    the difference to the inner neighbour (the leading term of the mean over
+    the half cell) reach ``screen`` times :math:`\delta_0`, and at their
+    neighbours.  Elsewhere :math:`|g| \lesssim \text{screen}^5\delta_0 < 10^{-6}`, so
+    the set can change between iterations without disturbing the residual at
+    the solver's tolerance.
 
     Parameters
     ----------
     grid : Grid
     density : Density
         The unit-mass density ρ′.
-    delta0 : float
-        Relative disagreement of the two rules at which the mean takes half the weight.
+    delta0, face_delta0 : float
+        Relative disagreement of the point value and the mean at which the
+        mean takes half the weight: ``delta0`` inside the box, falling towards
+        ``face_delta0`` on a face across which the density changes steeply
+        (:data:`FACE_STEEPNESS`).  There the point value is first-order wrong
+        (the boundary layer of a steep ramp), so the mean takes over earlier.
+        The blend depends only on how the density varies, not on which vertex
+        lies on a face, so a density independent of z gives the 2-D grid in
+        every z-slice.
     screen : float
         Fraction of ``delta0`` below which the Gauss mean is not computed.
     """
 
-    def __init__(self, grid: Grid, density, delta0: float = 0.3, screen: float = 0.05):
+    def __init__(self, grid: Grid, density, delta0: float = 0.3, face_delta0: float = 0.05, screen: float = 0.08):
         self.grid = grid
         self.density = density
         self.delta0 = delta0
+        self.face_delta0 = face_delta0
         self.screen = screen
         n = grid.n
         gauss = np.tile([-_T, _T], (n + 1, 1))
         gauss[0] = 0.25 + 0.5 * np.array([-_T, _T])
         gauss[-1] = -0.25 + 0.5 * np.array([-_T, _T])
         self._gauss = gauss
-        centroid = np.zeros(n + 1)
-        centroid[0], centroid[-1] = 0.25, -0.25
-        self._centroid = []
-        for k in range(grid.dim):
-            shape = [1] * grid.dim
-            shape[k] = n + 1
-            self._centroid.append(centroid.reshape(shape))
 
-    def _screened(self, rho_c: np.ndarray) -> np.ndarray:
-        """Flat indices of the vertices where the Gauss mean is computed."""
-        pad = np.pad(rho_c, 1, mode="reflect")
-        centre = tuple(slice(1, -1) for _ in range(rho_c.ndim))
-        indicator = np.zeros(rho_c.shape)
-        for k in range(rho_c.ndim):
-            up = list(centre)
-            down = list(centre)
+    def _screened(self, rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Flat indices of the vertices where the Gauss mean is computed, and their delta0."""
+        d = rho.ndim
+        pad = np.pad(rho, 1, mode="reflect")
+        second = np.zeros(rho.shape)
+        normal = np.zeros(rho.shape)
+        for k in range(d):
+            up = [slice(1, -1)] * d
+            down = [slice(1, -1)] * d
             up[k], down[k] = slice(2, None), slice(0, -2)
-            indicator += pad[tuple(up)] + pad[tuple(down)] - 2 * rho_c
-        mask = np.abs(indicator) > 24 * self.screen * self.delta0 * rho_c
+            second = np.maximum(second, np.abs(pad[tuple(up)] + pad[tuple(down)] - 2 * rho) / 24)
+            # on the faces normal to k the mean is over the half cell: a first-order shift
+            face = np.moveaxis(normal, k, 0)
+            face[0] = np.maximum(face[0], np.abs(np.take(rho, 1, axis=k) - np.take(rho, 0, axis=k)) / 4)
+            face[-1] = np.maximum(face[-1], np.abs(np.take(rho, -2, axis=k) - np.take(rho, -1, axis=k)) / 4)
+        # delta0 falls towards face_delta0 where the density changes steeply across a face
+        steep = (normal / rho) ** 2
+        delta0 = self.delta0 - (self.delta0 - self.face_delta0) * steep / (steep + FACE_STEEPNESS**2)
+        mask = np.maximum(second, normal) > self.screen * delta0 * rho
         if mask.any():
             grown = np.pad(mask, 1, mode="edge")
-            for k in range(mask.ndim):
-                up = [slice(1, -1)] * mask.ndim
-                down = [slice(1, -1)] * mask.ndim
+            for k in range(d):
+                up = [slice(1, -1)] * d
+                down = [slice(1, -1)] * d
                 up[k], down[k] = slice(2, None), slice(0, -2)
                 mask = mask | grown[tuple(up)] | grown[tuple(down)]
-        return np.flatnonzero(mask)
+        flat = np.flatnonzero(mask)
+        return flat, delta0.reshape(-1)[flat]
+
+    def _nodes(self, idx):
+        """Per Gauss point, the node coordinates ``xi`` (one array per axis) of the vertices ``idx``."""
+        for q in product(range(2), repeat=self.grid.dim):
+            yield [self._gauss[idx[k], q[k]] for k in range(self.grid.dim)]
 
     def __call__(self, vertices: np.ndarray, H: np.ndarray, *, derivatives: bool = False) -> DualCellDensity:
         r"""The density of every vertex's dual cell at moved vertices ``vertices`` and central Hessians ``H``."""
         grid, h, d = self.grid, self.grid.h, self.grid.dim
-        centroids = vertices + _offsets(H, self._centroid, h)
-        rho = extended_density(self.density, centroids)
+        rho = extended_density(self.density, vertices)
         grad = dH = None
         if derivatives:
-            grad = extended_gradient(self.density, centroids, h / 4)
-            dH = h * grad[..., :, None] * np.stack(np.broadcast_arrays(*self._centroid), axis=-1)[..., None, :]
-        screened = self._screened(rho)
+            grad = extended_gradient(self.density, vertices, h / 4)
+            dH = np.zeros(vertices.shape + (d,))
+        screened, delta0 = self._screened(rho)
         if screened.size == 0:
             return DualCellDensity(rho, grad, dH, 0)
         idx = np.unravel_index(screened, grid.shape)
         V = vertices.reshape(-1, d)[screened]
         HS = H.reshape(-1, d, d)[screened]
-        mean, g_mean, dH_mean = 0.0, 0.0, 0.0
-        for q in product(range(2), repeat=d):
-            xi = [self._gauss[idx[k], q[k]] for k in range(d)]
-            p = V + _offsets(HS, xi, h)
-            mean = mean + extended_density(self.density, p)
-            if derivatives:
-                g = extended_gradient(self.density, p, h / 4)
-                g_mean = g_mean + g
-                dH_mean = dH_mean + h * g[:, :, None] * np.stack(xi, axis=-1)[:, None, :]
-        scale = 1.0 / 2**d
-        mean = mean * scale
+        mean = 0.0
+        for xi in self._nodes(idx):
+            mean = mean + extended_density(self.density, V + _offsets(HS, xi, h))
+        mean = mean / 2**d
         centre = rho.reshape(-1)[screened]
         delta = 1.0 - centre / mean
-        g_of, dg = _limiter(delta, self.delta0)
+        g_of, dg = _limiter(delta, delta0)
         rho.reshape(-1)[screened] = centre + g_of * mean
         if derivatives:
+            # the mean's derivatives (2d evaluations per Gauss point) only where it has weight
             a_c, a_m = 1.0 - dg, g_of + dg * centre / mean
+            use = np.flatnonzero(np.abs(a_m) > 1e-4)
             flat_g, flat_dH = grad.reshape(-1, d), dH.reshape(-1, d, d)
-            flat_g[screened] = a_c[:, None] * flat_g[screened] + a_m[:, None] * g_mean * scale
-            flat_dH[screened] = a_c[:, None, None] * flat_dH[screened] + a_m[:, None, None] * dH_mean * scale
-        return DualCellDensity(rho, grad, dH, int(np.sum(np.abs(delta) > self.delta0)))
+            flat_g[screened] *= a_c[:, None]
+            flat_dH[screened] *= a_c[:, None, None]
+            if use.size:
+                sub = tuple(i[use] for i in idx)
+                g_mean, dH_mean = 0.0, 0.0
+                for xi in self._nodes(sub):
+                    g = extended_gradient(self.density, V[use] + _offsets(HS[use], xi, h), h / 4)
+                    g_mean = g_mean + g
+                    dH_mean = dH_mean + h * g[:, :, None] * np.stack(xi, axis=-1)[:, None, :]
+                rows = screened[use]
+                flat_g[rows] += a_m[use, None] * g_mean / 2**d
+                flat_dH[rows] += a_m[use, None, None] * dH_mean / 2**d
+        return DualCellDensity(rho, grad, dH, int(np.sum(np.abs(delta) > delta0)))

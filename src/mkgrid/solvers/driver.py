@@ -86,19 +86,24 @@ def _run(grid: Grid, density: Density, method: str, opts, timer: Timer, coarse_h
 
 
 def _estimate(grid: Grid, density: Density, opts, timer: Timer, levels: list, finest: np.ndarray):
-    """The error estimate from the level N/2 (:mod:`~mkgrid.solvers.estimate`), solved for it if the solve left none."""
-    m = grid.n // 2
-    if m < 2:
-        return None
+    """The error estimate from the level N/2 (:mod:`~mkgrid.solvers.estimate`), solved for it if the solve left none.
+
+    Where that grid's solve fails (a problem too coarse for it), N/2 + 1 is
+    tried; ``None`` if neither converges or N < 4.
+    """
     solved = {g.n: out for g, out in levels if out.converged}
-    if m not in solved:
-        newton = opts if isinstance(opts, NewtonOptions) else NewtonOptions(
-            average_density=getattr(opts, "average_density", False), linear_solver=opts.linear_solver)
-        out, _, _ = _nested_solve(Grid(m, grid.dim), density, replace(newton, tol=default_tol(m)), timer, [])
-        if not out.converged:
-            return None
-        solved[m] = out
-    return estimate_error(finest, solved[m].state.vertices)
+    newton = opts if isinstance(opts, NewtonOptions) else NewtonOptions(
+        average_density=getattr(opts, "average_density", False), linear_solver=opts.linear_solver)
+    for m in (grid.n // 2, grid.n // 2 + 1):
+        if m < 2 or m >= grid.n:
+            continue
+        if m not in solved:
+            out, _, _ = _nested_solve(Grid(m, grid.dim), density, replace(newton, tol=default_tol(m)), timer, [])
+            if not out.converged:
+                continue
+            solved[m] = out
+        return estimate_error(finest, solved[m].state.vertices)
+    return None
 
 
 def _usable(out, st, diagnostics) -> tuple[Status, str]:
@@ -200,7 +205,8 @@ def solve(density=1, *, n: int = 80, dim: int | None = None, method: str = "newt
     t0 = time.perf_counter()
     out, backend, levels = _run(grid, unit, method, opts, timer, coarse_history, v0=v0)
     st = out.state
-    estimate = _estimate(grid, unit, opts, timer, levels, st.vertices)
+    # an estimate of the discretisation error only means something for a solved discrete system
+    estimate = _estimate(grid, unit, opts, timer, levels, st.vertices) if out.converged else None
     wall = time.perf_counter() - t0
     v = st.v - float(np.sum(st.v * grid.trapezoid_weights()))
     diagnostics, J, target = diagnose(st.vertices, grid.points, unit)

@@ -4,9 +4,8 @@ The coarse-to-fine solve leaves the solution on :math:`N/2` cells beside the one
 on :math:`N` (where it does not -- a small or odd :math:`N`, Algorithm 1, a
 start from a given potential -- it is solved for the estimate).  The coarse
 map is interpolated at every fine reference vertex (tensor 4-point cubic
-interpolation of each displacement component, reflected evenly across the
-faces it slides along and oddly across the faces it is normal to; tensor
-cubic splines where :math:`N` is odd), and
+interpolation of each displacement component, one-sided next to the faces;
+tensor cubic splines where :math:`N` is odd), and
 
 .. math::
 
@@ -34,8 +33,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..grid import refine_cubic
-
 __all__ = ["ErrorEstimate", "estimate_error"]
 
 
@@ -55,6 +52,22 @@ def _reference(n: int, d: int) -> np.ndarray:
     return np.stack(np.meshgrid(*([x] * d), indexing="ij"), axis=-1)
 
 
+def _refine_one_sided(w: np.ndarray) -> np.ndarray:
+    """4-point cubic interpolation to the midpoints, one-sided in the first and last interval (no reflection)."""
+    out = w
+    for axis in range(w.ndim):
+        a = np.moveaxis(out, axis, 0)
+        n = a.shape[0]
+        mid = np.empty((n - 1,) + a.shape[1:])
+        mid[1:-1] = (-a[:-3] + 9 * a[1:-2] + 9 * a[2:-1] - a[3:]) / 16.0
+        mid[0] = (5 * a[0] + 15 * a[1] - 5 * a[2] + a[3]) / 16.0
+        mid[-1] = (5 * a[-1] + 15 * a[-2] - 5 * a[-3] + a[-4]) / 16.0
+        fine = np.empty((2 * n - 1,) + a.shape[1:])
+        fine[0::2], fine[1::2] = a, mid
+        out = np.moveaxis(fine, 0, axis)
+    return out
+
+
 def interpolate_map(coarse: np.ndarray, n: int) -> np.ndarray:
     """The coarse grid's vertices, as a map of the reference box, interpolated at the vertices of ``n`` cells.
 
@@ -72,8 +85,8 @@ def interpolate_map(coarse: np.ndarray, n: int) -> np.ndarray:
     d = coarse.shape[-1]
     m = coarse.shape[0] - 1
     displacement = coarse - _reference(m, d)
-    if n == 2 * m:
-        out = [refine_cubic(displacement[..., k], odd_axes=(k,)) for k in range(d)]
+    if n == 2 * m and m >= 3:
+        out = [_refine_one_sided(displacement[..., k]) for k in range(d)]
         return _reference(n, d) + np.stack(out, axis=-1)
     from scipy.interpolate import RegularGridInterpolator
 

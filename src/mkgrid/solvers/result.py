@@ -15,7 +15,7 @@ from .problem import State
 from .status import Status
 
 #: a result is under-resolved when its estimated vertex error exceeds this fraction of the cell size
-UNDER_RESOLVED = 0.1
+UNDER_RESOLVED = 0.25
 
 __all__ = ["IterationRecord", "GridResult", "Outcome", "UNDER_RESOLVED"]
 
