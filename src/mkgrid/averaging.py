@@ -66,18 +66,25 @@ def extended_density(density, points: np.ndarray) -> np.ndarray:
 
 
 def extended_gradient(density, points: np.ndarray, step: float) -> np.ndarray:
-    """∇ρ′ of the reflected extension: the density's own ``gradient`` if it has one, else central differences."""
+    """∇ρ′ of the reflected extension: ∇ρ′ at the reflected point, its sign flipped per reflection.
+
+    ∇ρ′ is the density's own ``gradient`` where it has one, else central
+    differences with ``step`` inside the box, one-sided within ``step`` of a
+    face (a difference across the face would see the kink of the extension).
+    """
+    inside = reflect_into_box(points)
+    # the reflection across a face flips the normal derivative; points on the box (faces included) keep theirs
+    in_box = (points >= 0.0) & (points <= 1.0)
+    sign = np.where(in_box | (np.mod(np.floor(points), 2.0) == 0.0), 1.0, -1.0)
     if hasattr(density, "gradient"):
-        inside = reflect_into_box(points)
-        sign = np.where(np.mod(np.floor(points), 2.0) == 0.0, 1.0, -1.0)  # reflection flips the derivative
         return sign * density.gradient(inside)
     out = np.empty(points.shape)
     for k in range(points.shape[-1]):
-        up, down = points.copy(), points.copy()
-        up[..., k] += step
-        down[..., k] -= step
-        out[..., k] = (extended_density(density, up) - extended_density(density, down)) / (2 * step)
-    return out
+        up, down = inside.copy(), inside.copy()
+        up[..., k] = np.minimum(inside[..., k] + step, 1.0)
+        down[..., k] = np.maximum(inside[..., k] - step, 0.0)
+        out[..., k] = (density(up) - density(down)) / (up[..., k] - down[..., k])
+    return sign * out
 
 
 def central_hessian(diag: np.ndarray, cross_plus: np.ndarray, cross_minus: np.ndarray) -> np.ndarray:

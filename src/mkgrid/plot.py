@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["plot_density", "plot_density_surface", "plot_grid", "plot_history", "plot_slice",
-           "slice_index", "thesis_slices", "save_figures"]
+__all__ = ["plot_density", "plot_density_surface", "plot_grid", "plot_history", "plot_convergence", "plot_slice",
+           "slice_index", "thesis_slices", "save_figures", "save_convergence_figure"]
 
 log = logging.getLogger(__name__)
 
@@ -232,6 +232,99 @@ def plot_history(history, axes=None, *, label=None):
     return axes[:2]
 
 
+def plot_convergence(history, axes=None, *, label=None):
+    r"""Algorithm 1's history: the step, the residual and :math:`\lambda` per iteration.
+
+    In the style of Figs 4.4-4.5 (and 4.8-4.9, 4.12-4.13): three panels
+    against the iteration number :math:`m`, in :math:`\log_{10}`, one curve
+    per call (overlay several grids with ``label``).  Record :math:`m` holds
+    the RMS norm of :math:`\mathbf R^{(m)}`, and the step and :math:`\lambda`
+    of the last trial solved from :math:`\mathbf U^{(m)}`: the accepted one,
+    or for the returned iterate the one that met the tolerance.  Iterations
+    with rejected trials (:math:`\lambda` amplified, more than one function
+    evaluation) are marked with an open square on the :math:`\lambda` panel;
+    the three stages of the thesis -- initialisation (:math:`\lambda` falling
+    to :math:`\lambda_{min}`), stabilisation and termination (:math:`\lambda`
+    amplified until the step is small) -- show there.
+
+    Parameters
+    ----------
+    history : list of IterationRecord or GridResult
+        The records (a result's ``history`` is taken when a result is given).
+    axes : sequence of three matplotlib.axes.Axes, optional
+        Where to draw; a new figure with three panels if omitted.
+    label : str, optional
+        Legend label of the curves.
+
+    Returns
+    -------
+    list of matplotlib.axes.Axes
+        The step, residual and :math:`\lambda` panels.
+    """
+    history = getattr(history, "history", history)
+    axes = _new_panels(axes, 3)
+    it = np.array([r.iteration for r in history], dtype=float)
+    fevals = np.array([r.function_evaluations for r in history], dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        step = np.log10(np.array([r.step for r in history], dtype=float))
+        res = np.log10(np.array([r.residual for r in history], dtype=float))
+        lam = np.log10(np.array([r.lam for r in history], dtype=float))
+    ok = np.isfinite(step)
+    line = axes[0].plot(it[ok], step[ok], "o-", ms=3, label=label)[0]
+    axes[1].plot(it, res, "o-", ms=3, label=label, color=line.get_color())
+    ok = np.isfinite(lam)
+    axes[2].step(it[ok], lam[ok], "-", where="post", label=label, color=line.get_color())
+    rejected = ok & (np.diff(fevals, prepend=0.0) > 1)
+    axes[2].plot(it[rejected], lam[rejected], "s", mfc="none", color=line.get_color())
+    axes[0].set_ylabel(r"$\log_{10}\|\mathbf{U}^{(m+1)}-\mathbf{U}^{(m)}\|$")
+    axes[1].set_ylabel(r"$\log_{10}\|\mathbf{R}^{(m)}\|$")
+    axes[2].set_ylabel(r"$\log_{10}\lambda$")
+    for a in axes[:3]:
+        a.set_xlabel("iteration m")
+        a.grid(True, alpha=0.3)
+        if label is not None:
+            a.legend()
+    return axes[:3]
+
+
+def save_convergence_figure(histories, path, *, title=None, dpi=110):
+    """Write :func:`plot_convergence` of several runs, overlaid, as one PNG.
+
+    Histories without :math:`\\lambda` (methods ``newton``, ``policy``) get
+    :func:`plot_history`'s two panels instead.
+
+    Parameters
+    ----------
+    histories : dict
+        Curve label (for instance ``"N = 20"``) to a history or result.
+    path : str or path-like
+        The PNG file.
+    title : str, optional
+        The figure's title.
+    dpi : int
+        Resolution.
+
+    Returns
+    -------
+    Path
+    """
+    from matplotlib.figure import Figure
+
+    runs = {label: getattr(h, "history", h) for label, h in histories.items()}
+    with_lam = any(np.isfinite(r.lam) for h in runs.values() for r in h)
+    fig = Figure(figsize=(15, 4.2) if with_lam else (10, 4), layout="constrained")
+    axes = [fig.add_subplot(1, 3 if with_lam else 2, k) for k in ((1, 2, 3) if with_lam else (1, 2))]
+    for label, history in runs.items():
+        # Algorithm 1 (lambda recorded): step, residual, lambda; else plot_history's two panels
+        (plot_convergence if with_lam else plot_history)(history, axes=axes, label=str(label))
+    if title:
+        fig.suptitle(title)
+    path = Path(path)
+    fig.savefig(path, dpi=dpi)
+    log.info("wrote %s", path)
+    return path
+
+
 def slice_index(vertices, axis=2, value=0.5) -> int:
     """The computational plane along ``axis`` whose new coordinate ``x'_axis`` is closest to ``value`` on average.
 
@@ -369,8 +462,12 @@ def save_figures(result, outdir, *, dpi=110, slices=None) -> list[Path]:
                            axes=[fig.add_subplot(grid[r, 2 * c]), fig.add_subplot(grid[r, 2 * c + 1])],
                            resolution=120)
         save(fig, "slices.png")
-    fig = Figure(figsize=(10, 4), layout="constrained")
-    plot_history(result.history, axes=[fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)])
+    if result.method == "thesis":  # with lambda, as Figs 4.4-4.5
+        fig = Figure(figsize=(15, 4.2), layout="constrained")
+        plot_convergence(result.history, axes=[fig.add_subplot(1, 3, k) for k in (1, 2, 3)])
+    else:
+        fig = Figure(figsize=(10, 4), layout="constrained")
+        plot_history(result.history, axes=[fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)])
     fig.suptitle(f"{result.method}, n={result.n}: convergence")
     save(fig, "history.png")
     return paths

@@ -5,7 +5,9 @@ thesis's CPU times are its own machine's (MATLAB); ours are the wall time of
 :func:`mkgrid.solve` (mass normalisation excluded).  With ``method="newton"``
 (the default) the iteration counts are Newton steps, not the regularised
 iterations of Algorithm 1; ``method="thesis"`` runs Algorithm 1 with the
-table's :math:`\\lambda` parameters.
+table's :math:`\\lambda` parameters, and ``stopping="thesis"`` with the
+reading of its norm and tolerance that comes closest to the tables
+(``docs/method.md``, "Algorithm 1 as the thesis ran it").
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from .examples import example as get_example
 from .io import json_safe
 from .solvers import solve
 
-__all__ = ["THESIS_TABLES", "TABLE_NUMBERS", "reproduce", "to_markdown", "to_json"]
+__all__ = ["THESIS_TABLES", "TABLE_NUMBERS", "reproduce", "to_markdown", "to_json", "save_history_figure"]
 
 log = logging.getLogger(__name__)
 
@@ -62,7 +64,7 @@ _ERROR_DIGITS = {1: 2, 2: 2, 3: 2, 4: 2, 5: 3, 6: 3}
 _FIELDS = ("error", "displacement_root", "cpu_time_s", "iterations", "function_evaluations")
 
 
-def reproduce(example, *, n_values=None, method="newton", **options) -> list[dict]:
+def reproduce(example, *, n_values=None, method="newton", histories=None, **options) -> list[dict]:
     """Solve thesis example ``example`` for several ``N`` and pair each result with the thesis's row.
 
     Parameters
@@ -75,8 +77,12 @@ def reproduce(example, *, n_values=None, method="newton", **options) -> list[dic
     method : str
         Solver method; with ``"thesis"`` the example's :math:`\\lambda`
         parameters (``thesis_options``) are used, overridden by ``options``.
+    histories : dict, optional
+        If given, filled with ``N -> history`` (the runs' iteration records,
+        for :func:`save_history_figure`).
     **options
-        Further solver options.
+        Further solver options (``stopping="thesis"`` for Algorithm 1 as the
+        thesis ran it).
 
     Returns
     -------
@@ -85,7 +91,8 @@ def reproduce(example, *, n_values=None, method="newton", **options) -> list[dic
         ``method``, ``converged``, ``status``, ``error``,
         ``displacement_root``, ``cpu_time_s``, ``iterations``,
         ``function_evaluations`` and the same five numbers prefixed
-        ``thesis_`` (``None`` where the thesis has no row for that ``N``).
+        ``thesis_`` (``None`` where the thesis has no row for that ``N``);
+        with ``method="thesis"`` also ``stopping``.
     """
     ex = get_example(example)
     if n_values is None:
@@ -96,6 +103,8 @@ def reproduce(example, *, n_values=None, method="newton", **options) -> list[dic
     for n in n_values:
         log.info("reproduce: example %d, n=%s, method=%s", ex.number, n, method)
         r = solve(ex.number, n=n, method=method, **opts)
+        if histories is not None:
+            histories[r.n] = r.history
         row = {
             "example": ex.number, "table": TABLE_NUMBERS[ex.number], "dim": ex.dim, "n": r.n, "method": method,
             "converged": bool(r.converged), "status": r.status,
@@ -103,6 +112,8 @@ def reproduce(example, *, n_values=None, method="newton", **options) -> list[dic
             "cpu_time_s": r.timings["wall_time"], "iterations": r.iterations,
             "function_evaluations": r.function_evaluations,
         }
+        if method == "thesis":
+            row["stopping"] = opts.get("stopping", "tight")
         published = table.get(r.n)
         for name, value in zip(_FIELDS, published or (None,) * len(_FIELDS)):
             row["thesis_" + name] = value
@@ -135,7 +146,8 @@ def to_markdown(rows: list[dict]) -> str:
     ex, dim = rows[0]["example"], rows[0]["dim"]
     root = "√d" if dim == 2 else "∛d"
     edigits = _ERROR_DIGITS.get(ex, 3)
-    head = (f"Example {ex} (thesis Table {rows[0]['table']}), method {rows[0]['method']}: "
+    stopping = f", stopping {rows[0]['stopping']}" if rows[0].get("stopping") else ""
+    head = (f"Example {ex} (thesis Table {rows[0]['table']}), method {rows[0]['method']}{stopping}: "
             "thesis | ours\n\n")
     cols = ["Number of cells", "Error (thesis)", "Error (ours)", f"{root} (thesis)", f"{root} (ours)",
             "CPU time s (thesis)", "wall time s (ours)", "Iterations (thesis)", "Iterations (ours)",
@@ -168,3 +180,30 @@ def to_json(rows: list[dict]) -> str:
     str
     """
     return json.dumps(json_safe(rows), indent=2, allow_nan=False) + "\n"
+
+
+def save_history_figure(example, histories: dict, path, *, method="thesis", stopping=None):
+    """Write the convergence histories of a :func:`reproduce` run as one PNG (as Figs 4.4-4.5).
+
+    Parameters
+    ----------
+    example : int
+        The example number (for the title).
+    histories : dict
+        ``N -> history``, as filled by :func:`reproduce`.
+    path : str or path-like
+        The PNG file.
+    method, stopping : str
+        For the title.
+
+    Returns
+    -------
+    Path
+    """
+    from .plot import save_convergence_figure
+
+    ex = get_example(example)
+    runs = {f"N = {n}": h for n, h in sorted(histories.items())}
+    how = f"method {method}" + (f", stopping {stopping}" if stopping else "")
+    return save_convergence_figure(runs, path, title=f"Example {ex.number} (thesis Table {TABLE_NUMBERS[ex.number]}), "
+                                   f"{how}: convergence (RMS norms)")

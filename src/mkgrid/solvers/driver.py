@@ -40,7 +40,8 @@ def _solve_level(grid: Grid, density: Density, opts, v0: np.ndarray, timer: Time
         return out, backend
     log.info("n=%d: %s from the initial guess (%s); continuing in the density", grid.n, out.status, out.message)
     first = f"{out.status} from the initial guess"
-    cont, _ = continuation(grid, density, opts, backend, timer)
+    cont, path = continuation(grid, density, opts, backend, timer)
+    cont.continuation_steps = len(path)
     cont.message = f"{cont.message}; Newton alone: {first}"
     cont.history = out.history + cont.history
     return cont, backend
@@ -226,6 +227,7 @@ def solve(density=1, *, n: int = 80, dim: int | None = None, method: str = "newt
         mass_scale=unit.scale, mass_error_estimate=unit.mass().relative_error_estimate,
         timings=timings, linear_solver=backend.name, linear_iterations=backend.stats.iterations,
         peak_memory_mib=_peak_memory_mib(), estimate=estimate,
+        continuation_steps=sum(o.continuation_steps for _, o in levels),
     )
     if result.under_resolved:
         warnings.warn(f"the grid does not resolve the density: the estimated vertex error {estimate.error:.2g} is "

@@ -57,6 +57,14 @@ class GridResult:
         Seconds spent in ``controls``, ``assembly``, ``setup`` and ``solve``
         (linear solves), ``normalisation`` (mass quadrature) and ``startup``
         (loading compiled kernels), neither part of ``wall_time`` (the solve).
+    estimate : ErrorEstimate or None
+        The a posteriori estimate of the maximum vertex error
+        (:attr:`estimated_error`, :mod:`~mkgrid.solvers.estimate`); ``None``
+        when the discrete system was not solved, for ``n < 4``, or when no
+        coarser grid could be solved for it.
+    continuation_steps : int
+        Steps of continuation in the density taken on all levels together
+        (0 where Newton's method converged from its initial guess).
     """
 
     n: int
@@ -88,6 +96,7 @@ class GridResult:
     linear_iterations: int
     peak_memory_mib: float
     estimate: ErrorEstimate | None = None
+    continuation_steps: int = 0
 
     @property
     def estimated_error(self) -> float | None:
@@ -137,7 +146,7 @@ class GridResult:
             "peak_memory_mib": self.peak_memory_mib,
             **(self.estimate.as_dict() if self.estimate is not None else
                {"estimated_error": None, "estimate_coarse_n": None}),
-            "under_resolved": self.under_resolved,
+            "under_resolved": self.under_resolved, "continuation_steps": self.continuation_steps,
             "options": {f.name: getattr(self.options, f.name) for f in fields(self.options)},
         }
 
@@ -156,3 +165,4 @@ class Outcome:
     iterations: int
     fevals: int
     history: list = field(default_factory=list)
+    continuation_steps: int = 0

@@ -64,6 +64,11 @@ class Reading:
     tol: float = 1e-8
     sufficient_decrease: bool = False
 
+    def __post_init__(self):
+        for name in ("norm", "step_norm"):
+            if getattr(self, name) not in NORMS:
+                raise ValueError(f"{name} must be one of {', '.join(NORMS)}, got {getattr(self, name)!r}")
+
     def margin(self) -> float:
         r"""How much a trial must decrease :math:`\|\mathbf R\|` to be accepted (step 8)."""
         return self.tol if self.sufficient_decrease else 0.0
@@ -75,11 +80,6 @@ class Reading:
     def step(self, dU: np.ndarray) -> float:
         """:math:`\\|\\mathbf U^{(m+1)}-\\mathbf U^{(m)}\\|` in this reading."""
         return NORMS[self.step_norm](dU - np.mean(dU) if self.centre_step else dU)
-
-    def describe(self) -> str:
-        r = f"{self.norm}{'(R - mean)' if self.centre_residual else '(R)'}"
-        u = f"{self.step_norm}{'(dU - mean)' if self.centre_step else '(dU)'}"
-        return f"{r}, {u}, tol {self.tol:.0e}" + (", decrease > tol" if self.sufficient_decrease else "")
 
 
 #: the presets of ``ThesisOptions.stopping``: ``"tight"`` runs to the discrete solution; ``"thesis"`` is
@@ -182,8 +182,10 @@ def thesis_algorithm(problem: Problem, opts: ThesisOptions, v0: np.ndarray, back
             rec.function_evaluations = fevals
             if not np.all(np.isfinite(trial.value)):
                 return _done(st, Status.DIVERGED, f"non-finite residual at iteration {m + 1}", m, fevals, history)
-            decision = "accept" if reading.residual(trial.value) < nR - margin else ("cap" if lam >= opts.lam_max
-                                                                            else "reject")
+            if reading.residual(trial.value) < nR - margin:
+                decision = "accept"
+            else:
+                decision = "cap" if lam >= opts.lam_max else "reject"
             if observer is not None:
                 observer("evaluated", m=m, value=trial.value, lam=lam, decision=decision)
             if decision == "accept":  # step 8: damp unless lambda = lambda_min, never below it

@@ -1,0 +1,128 @@
+"""The dual-cell density: exact means, the limiter between point value and mean, screening, derivatives."""
+
+import numpy as np
+import pytest
+
+from mkgrid.averaging import DualCellAverage, extended_density
+from mkgrid.density import Density
+from mkgrid.grid import Grid, reflect_into_box
+from mkgrid.solvers.problem import Problem
+
+
+def test_reflection_into_the_box():
+    p = np.array([[-0.25, 0.5], [1.25, 0.5], [2.5, -1.75], [0.3, 0.7]])
+    assert np.allclose(reflect_into_box(p), [[0.25, 0.5], [0.75, 0.5], [0.5, 0.25], [0.3, 0.7]])
+    dens = Density(lambda x, y: 1 + x + 2 * y, 2)
+    assert np.allclose(extended_density(dens, p), dens(reflect_into_box(p)))
+
+
+def _identity_state(n, d=2):
+    g = Grid(n, d)
+    H = np.broadcast_to(np.eye(d), g.shape + (d, d)).copy()
+    return g, g.points.copy(), H
+
+
+def test_gauss_mean_is_exact_for_cubic_densities():
+    """Without the limiter (delta0 -> 0) the value is the two-point Gauss mean: exact for cubics, half cells on
+    faces."""
+    g, V, H = _identity_state(8)
+    h = g.h
+    dens = Density(lambda x, y: 2 + x**3 + x * y**2, 2)
+    avg = DualCellAverage(g, dens, delta0=1e-12, face_delta0=1e-12, screen=0.0)
+    got = avg(V, H).value
+    # the exact mean over the dual cell [x - h/2, x + h/2] cut at the faces, by sympy-free antiderivatives
+    def F(x0, x1, y0, y1):
+        ix = lambda a, b, p: (b ** (p + 1) - a ** (p + 1)) / (p + 1)  # noqa: E731
+        return 2 * (x1 - x0) * (y1 - y0) + ix(x0, x1, 3) * (y1 - y0) + ix(x0, x1, 1) * ix(y0, y1, 2)
+    x = g.points
+    x0, x1 = np.maximum(x[..., 0] - h / 2, 0), np.minimum(x[..., 0] + h / 2, 1)
+    y0, y1 = np.maximum(x[..., 1] - h / 2, 0), np.minimum(x[..., 1] + h / 2, 1)
+    exact = F(x0, x1, y0, y1) / ((x1 - x0) * (y1 - y0))
+    assert np.abs(got - exact).max() < 1e-13
+
+
+def test_limiter_keeps_the_point_value_where_the_density_is_resolved():
+    g, V, H = _identity_state(32)
+    dens = Density(lambda x, y: 1 + 0.5 * np.sin(np.pi * x) * np.cos(np.pi * y), 2)
+    out = DualCellAverage(g, dens)(V, H)
+    assert np.abs(out.value - dens(V)).max() < 1e-6 * np.abs(dens(V)).max()
+    assert out.averaged == 0
+
+
+def test_limiter_takes_the_mean_where_the_density_is_not_resolved():
+    """A steep ramp on a face: the point value at x = 0 is far from the mean over the half cell, which takes over."""
+    g, V, H = _identity_state(8)
+    dens = Density(lambda x, y: 1 + 200 * x + 0 * y, 2)
+    out = DualCellAverage(g, dens)(V, H)
+    mean_half_cell = 1 + 200 * (g.h / 4)  # the mean of a linear density over [0, h/2]
+    assert out.value[0, 3] == pytest.approx(mean_half_cell, rel=1e-3)
+    assert out.averaged > 0
+    # inside the box the mean of a linear density is its value at the vertex
+    assert np.allclose(out.value[2:-2, :], dens(V)[2:-2, :], rtol=1e-12)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_screening_changes_nothing_that_matters(seed):
+    """Skipping the Gauss mean where the second differences are small changes the values by < 1e-5 (relative)."""
+    rng = np.random.default_rng(seed)
+    cx, cy = rng.uniform(0.2, 0.8, 2)
+    dens = Density(lambda x, y: 1 + 300 * np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / 0.01), 2)
+    g, V, H = _identity_state(24)
+    full = DualCellAverage(g, dens, screen=0.0)(V, H).value
+    screened = DualCellAverage(g, dens)(V, H).value
+    assert np.abs(screened / full - 1).max() < 1e-5
+
+
+def test_derivatives_of_the_dual_cell_density():
+    """d rho / d x' and d rho / d H against central differences, on a steep ramp where the blend is active."""
+    g = Grid(8, 2)
+    dens = Density(lambda x, y: 1 + 60 * x + 5 * x * y + 0 * y, 2)
+    avg = DualCellAverage(g, dens)
+    rng = np.random.default_rng(1)
+    V = g.points + 0.01 * rng.standard_normal(g.shape + (2,)) * (g.points * (1 - g.points))
+    H = np.broadcast_to(np.eye(2), g.shape + (2, 2)) + 0.1 * np.array([[1.0, 0.3], [0.3, -0.5]])
+    out = avg(V, H, derivatives=True)
+    assert np.abs(out.value / dens(V) - 1).max() > 0.05  # the mean is in use on the face x = 0
+    eps = 1e-6
+    for k in range(2):
+        dV = np.zeros_like(V)
+        dV[..., k] = eps
+        fd = (avg(V + dV, H).value - avg(V - dV, H).value) / (2 * eps)
+        # face vertices do not move along the normal (the extension has a kink there): tangential parts only
+        moving = ~g.boundary_normal_mask(k)
+        assert np.abs(out.gradient[..., k] - fd)[moving].max() < 1e-5 * np.abs(fd).max()
+        for l in range(2):
+            dH = np.zeros_like(H)
+            dH[..., k, l] = eps
+            fd = (avg(V, H + dH).value - avg(V, H - dH).value) / (2 * eps)
+            assert np.abs(out.hessian_derivative[..., k, l] - fd).max() < 1e-5 * max(np.abs(fd).max(), 1.0)
+
+
+@pytest.mark.parametrize("average", [True, False])
+def test_newton_matrix_is_the_derivative_of_the_residual(average):
+    """The assembled Jacobian against central differences of mu, away from the kinks of the stencil choice.
+
+    Where a face of the admissible set is optimal (``constrained``) the residual is not differentiable; a mild
+    density keeps the drift central everywhere (upwinding, where central differences would break the M-matrix
+    signs, is the other deliberate difference).  The blend's own derivatives are tested above.
+    """
+    g = Grid(24, 2)
+    dens = Density(lambda x, y: 1 + 2 * np.exp(-((x - 0.4) ** 2 + (y - 0.6) ** 2) / 0.02), 2).normalized()
+    prob = Problem(g, dens, average=average)
+    x = g.points
+    v = 0.01 * np.cos(np.pi * x[..., 0]) * np.cos(2 * np.pi * x[..., 1])
+    st = prob.evaluate(v)
+    K = prob.matrix(st, drift=True)
+    dv = np.cos(2 * np.pi * x[..., 0]) * np.cos(np.pi * x[..., 1])
+    eps = 1e-6
+    fd = (prob.evaluate(v + eps * dv).value - prob.evaluate(v - eps * dv).value) / (2 * eps)
+    Kd = (K @ dv.ravel()).reshape(g.shape)
+    kink = np.pad(st.field.constrained, 1)
+    near = kink[2:, 1:-1] | kink[:-2, 1:-1] | kink[1:-1, 2:] | kink[1:-1, :-2] | kink[1:-1, 1:-1]
+    assert near.sum() < 0.3 * near.size
+    err = np.abs(Kd - fd)[~near] / np.abs(fd).max()
+    # exact but for the quarter-cell differences of grad rho' (the drift); a few vertices sit where the stencil
+    # choice switches
+    assert np.quantile(err, 0.5) < 1e-4
+    assert np.quantile(err, 0.98) < 1e-3
+    assert err.max() < 5e-3

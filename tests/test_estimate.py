@@ -1,0 +1,80 @@
+"""The a posteriori vertex-error estimate: within a factor 3 of the true error on every exact map we know."""
+
+import numpy as np
+import pytest
+
+import mkgrid
+from mkgrid.examples import exact_map
+from mkgrid.grid import Grid
+from mkgrid.solvers.estimate import estimate_error, interpolate_map
+
+
+def _ramp_exact(s, K):
+    return (np.sqrt(1 + 2 * K * s * (1 + K / 2)) - 1) / K
+
+
+def _check(r, true):
+    assert r.converged, r.message
+    assert r.estimated_error is not None
+    ratio = r.estimated_error / true
+    assert 1 / 3 <= ratio <= 3, (r.n, r.estimated_error, true)
+    report = r.report()
+    assert report["estimated_error"] == pytest.approx(r.estimated_error)
+    assert report["estimate_coarse_n"] in (r.n // 2, r.n // 2 + 1)
+    return ratio
+
+
+@pytest.mark.parametrize("n", [8, 16, 31, 32, 64])
+def test_estimate_bounds_the_2d_exact_map_error(n):
+    em = exact_map(2)
+    r = mkgrid.solve(em.density, n=n)
+    _check(r, np.abs(r.vertices - em.gradient(Grid(n, 2).points)).max())
+
+
+@pytest.mark.parametrize("n", [8, 16])
+def test_estimate_bounds_the_3d_exact_map_error(n):
+    em = exact_map(3)
+    r = mkgrid.solve(em.density, n=n)
+    _check(r, np.abs(r.vertices - em.gradient(Grid(n, 3).points)).max())
+
+
+@pytest.mark.parametrize("K", [1.0, 20.0, 200.0, 1000.0])
+@pytest.mark.parametrize("n", [16, 32, 64])
+def test_estimate_bounds_the_ramp_error(K, n):
+    r = mkgrid.solve(f"1+{K}*x", n=n)
+    s = np.linspace(0.0, 1.0, n + 1)
+    _check(r, np.abs(r.vertices[:, 0, 0] - _ramp_exact(s, K)).max())
+    # the warning threshold: a quarter of a cell
+    assert r.under_resolved == (r.estimated_error > 0.25 / n)
+
+
+def test_estimate_for_the_thesis_method_and_a_given_start():
+    """Algorithm 1 and a resumed solve leave no coarse level: it is solved for the estimate."""
+    r = mkgrid.solve(1, n=16, method="thesis")
+    assert r.estimated_error is not None and r.estimate.coarse_n == 8
+    again = mkgrid.solve(1, n=16, initial_potential=r.potential, average_density=False)
+    assert again.estimated_error == pytest.approx(r.estimated_error, rel=1e-3)
+
+
+def test_no_estimate_without_a_solved_system():
+    r = mkgrid.solve(1, n=16, maxiter=1, tol=1e-13)
+    assert not r.converged and r.estimated_error is None
+    assert r.report()["estimated_error"] is None
+    assert not r.under_resolved
+
+
+def test_interpolated_map_is_exact_for_cubic_displacements():
+    """The coarse map is interpolated by cubics: a cubic displacement is reproduced at every fine vertex."""
+    m, d = 8, 2
+    ref = Grid(m, d).points
+    def disp(p):
+        return np.stack([0.1 * p[..., 0] * (1 - p[..., 0]) * p[..., 1] ** 2,
+                         0.05 * p[..., 1] ** 3 - 0.02 * p[..., 0] * p[..., 1]], axis=-1)
+    coarse = ref + disp(ref)
+    for n in (16, 13):  # doubling (4-point cubic) and not (splines)
+        fine_ref = Grid(n, d).points
+        got = interpolate_map(coarse, n)
+        tol = 1e-13 if n == 16 else 2e-3
+        assert np.abs(got - (fine_ref + disp(fine_ref))).max() < tol
+    # identical maps give a zero estimate
+    assert estimate_error(Grid(16, d).points, ref).error == pytest.approx(0.0, abs=1e-15)

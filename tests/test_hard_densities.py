@@ -1,0 +1,137 @@
+"""Hard densities: steep ramps, exponentials, high-contrast peaks -- converged on a usable grid, or honestly not."""
+
+import contextlib
+
+import numpy as np
+import pytest
+
+import mkgrid
+from mkgrid.errors import UnderResolvedWarning
+from mkgrid.grid import Grid
+
+
+def ramp_exact(s, K):
+    """The exact 1-D map of the unit-mass density (1 + K x) / (1 + K/2): x'(s) = (sqrt(1 + 2 K s (1 + K/2)) - 1) / K."""
+    return (np.sqrt(1 + 2 * K * s * (1 + K / 2)) - 1) / K
+
+
+def _ramp_error(r, K):
+    s = np.linspace(0.0, 1.0, r.n + 1)
+    line = r.vertices[(slice(None),) + (0,) * (r.dim - 1) + (0,)]
+    return float(np.abs(line - ramp_exact(s, K)).max())
+
+
+def _usable(r):
+    """The properties that 'converged' promises, checked from the vertices directly."""
+    V = r.vertices
+    assert np.all(np.isfinite(V))
+    assert np.all((V >= -1e-12) & (V <= 1 + 1e-12))
+    # every quadrilateral corner positively oriented (shoelace, independent of mkgrid.diagnostics)
+    if r.dim == 2:
+        a, b, c, d = V[:-1, :-1], V[1:, :-1], V[1:, 1:], V[:-1, 1:]
+        for p, q, s in ((a, b, d), (b, c, a), (c, d, b), (d, a, c)):
+            e1, e2 = q - p, s - p
+            assert np.all(e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0] > 0)
+
+
+def _fitted_order(ns, errors):
+    return -np.polyfit(np.log(ns), np.log(errors), 1)[0]
+
+
+@pytest.mark.parametrize("K, ns, order", [(1.0, (16, 32, 64), 1.9), (2.0, (32, 64, 128), 1.8)])
+def test_resolved_ramps_converge_at_second_order(K, ns, order):
+    errors = []
+    for n in ns:
+        r = mkgrid.solve(f"1+{K}*x", n=n)
+        assert r.converged, r.message
+        _usable(r)
+        errors.append(_ramp_error(r, K))
+    assert _fitted_order(ns, errors) > order, errors
+
+
+@pytest.mark.parametrize("K", [20.0, 200.0, 1000.0])
+def test_steep_ramps_are_untangled_and_converge(K):
+    """The boundary layer of width 1 / (2K(1 + K/2)) is far below the cell size: the error falls like h^(1/2)."""
+    ns, errors = (16, 32, 64), []
+    for n in ns:
+        with pytest.warns(UnderResolvedWarning) if K >= 200 and n >= 32 else contextlib.nullcontext():
+            r = mkgrid.solve(f"1+{K}*x", n=n)
+        assert r.converged, r.message
+        _usable(r)
+        errors.append(_ramp_error(r, K))
+        # the discrete mass balance holds: kappa is small, not the O(1) that let the grid fold
+        assert abs(r.kappa) < 2e-3
+    assert errors[0] > errors[1] > errors[2]
+    assert _fitted_order(ns, errors) > 0.4, errors
+    assert errors[-1] < 0.3 / ns[-1]  # under a third of a cell
+
+
+def test_issue_ramp_1_plus_200x_at_32():
+    """Reported: 992 of 1024 cells tangled, x'(1/32) = 1.088 (exact 0.173), 'converged'."""
+    r = mkgrid.solve("1+200*x", n=32)
+    assert r.converged and r.status == "converged" and r.exit_code == 0
+    _usable(r)
+    assert abs(r.vertices[1, 0, 0] - ramp_exact(1 / 32, 200)) < 0.01
+
+
+def test_issue_ramp_1_plus_20x_at_32_is_accurate():
+    """Reported: x'(1/32) = 0.203, exact 0.142."""
+    r = mkgrid.solve("1+20*x", n=32)
+    assert r.converged
+    assert abs(r.vertices[1, 0, 0] - ramp_exact(1 / 32, 20)) < 0.01
+
+
+def test_exponential_is_untangled():
+    """Reported: exp(10 x) at 64^2 had 4032 of 4096 cells tangled, exit 0."""
+    r = mkgrid.solve("exp(10*x)", n=64)
+    assert r.converged, r.message
+    _usable(r)
+    # a function of x alone: every y-line is the same, y' = y
+    assert np.abs(r.vertices[..., 1] - Grid(64, 2).points[..., 1]).max() < 1e-8
+
+
+def test_steep_power_in_3d_stays_in_the_box():
+    """Reported: 0.001 + x**8 in 3-D at 32^3 put every x-plane outside the box, exit 0."""
+    r = mkgrid.solve("0.001 + x**8", n=16, dim=3)
+    assert r.converged, r.message
+    assert r.diagnostics.outside_vertices == 0 and r.diagnostics.tangled_cells == 0
+    x = r.vertices[:, 0, 0, 0]
+    assert np.all(np.diff(x) > 0)
+
+
+@pytest.mark.parametrize("expr, n", [
+    ("1+1e3*exp(-100*((x-.5)**2+(y-.5)**2))", 32),
+    ("1+1e3*exp(-50*((x-.3)**2+(y-.3)**2))+5e2*exp(-50*((x-.7)**2+(y-.6)**2))", 32),
+    ("1+1e2*exp(-400*((x-1)**2+(y-1)**2))", 32),
+])
+def test_gaussians_of_contrast_1e3_are_untangled_and_inside(expr, n):
+    r = mkgrid.solve(expr, n=n)
+    assert r.converged, r.message
+    _usable(r)
+    assert r.estimated_error is not None
+
+
+def test_continuation_rescues_newton():
+    """Newton alone fails on a contrast-1e4 peak (its linear solves break down); following the density succeeds."""
+    expr = "1+1e4*exp(-100*((x-.5)**2+(y-.5)**2))"
+    alone = mkgrid.solve(expr, n=32, continuation=False)
+    assert not alone.converged and alone.status != "converged"
+    assert alone.exit_code == mkgrid.EXIT_CODES[mkgrid.Status(alone.status)] > 0
+    r = mkgrid.solve(expr, n=32)
+    assert r.converged, r.message
+    assert alone.continuation_steps == 0 < r.continuation_steps
+    assert r.report()["continuation_steps"] == r.continuation_steps
+
+
+def test_sharp_corner_peak_fails_honestly():
+    """Contrast 1e4 in a corner, narrower than the grid: the narrow stencil cannot stay monotone; no false success."""
+    r = mkgrid.solve("1+1e4*exp(-400*((x-1)**2+(y-1)**2))", n=32)
+    assert not r.converged
+    assert r.exit_code != 0
+    d = r.diagnostics
+    if r.status == "tangled":
+        assert d.tangled_cells > 0
+    elif r.status == "left_box":
+        assert d.outside_vertices > 0 and d.tangled_cells == 0
+    report = r.report()
+    assert report["converged"] is False and report["status"] == str(r.status)
