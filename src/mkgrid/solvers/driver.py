@@ -230,7 +230,9 @@ def solve(density=1, *, n: int = 80, dim: int | None = None, method: str = "newt
         continuation_steps=sum(o.continuation_steps for _, o in levels),
     )
     if result.under_resolved:
-        warnings.warn(f"the grid does not resolve the density: the estimated vertex error {estimate.error:.2g} is "
-                      f"{estimate.error * grid.n:.2g} of a cell; use a larger n or smooth the density",
+        what = (f"the estimated vertex error {estimate.error:.2g} is {estimate.error * grid.n:.2g} of a cell"
+                if estimate is not None else f"no grid of about n/2 = {grid.n // 2} cells could be solved for an "
+                                             f"error estimate")
+        warnings.warn(f"the grid does not resolve the density: {what}; use a larger n or smooth the density",
                       UnderResolvedWarning, stacklevel=2)
     return result

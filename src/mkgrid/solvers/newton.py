@@ -23,6 +23,9 @@ MIN_STEP = 2.0**-10
 #: stagnation: less than this relative decrease of the RMS residual over STAGNATION_WINDOW iterations
 STAGNATION_DECREASE = 0.01
 STAGNATION_WINDOW = 6
+#: steps that do not decrease the residual (by at most this factor up) taken per level before the line search fails
+NONMONOTONE_STEPS = 5
+NONMONOTONE_GROWTH = 1.5
 #: without a line search, a residual this many times the initial one counts as divergence
 DIVERGENCE_GROWTH = 1e6
 
@@ -35,7 +38,9 @@ def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, back
     :math:`\mu - \kappa`, step lengths :math:`1, \tfrac12, \dots, 2^{-10}`).
     The run ends with a :class:`~mkgrid.solvers.status.Status`: converged
     (max :math:`|\mu-\kappa|` at most ``tol``), line search failed (no step
-    length reduces the residual), stagnated (the RMS residual fell by less than
+    length reduces the residual, after up to :data:`NONMONOTONE_STEPS` steps
+    that let it grow by at most :data:`NONMONOTONE_GROWTH`: the residual of a
+    density that jumps is not differentiable), stagnated (the RMS residual fell by less than
     1 % over 6 iterations), linear solver failed, diverged (a non-finite
     iterate, or without line search a residual :math:`10^6` times the first),
     or the iteration limit.
@@ -44,7 +49,7 @@ def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, back
     st = problem.evaluate(v0)
     kappa = float(np.mean(st.value))
     history = []
-    fevals = 0
+    fevals = nonmonotone = 0
     y2 = None
     for it in range(opts.maxiter + 1):
         r = st.value - kappa
@@ -79,6 +84,7 @@ def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, back
             return outcome(Status.LINEAR_SOLVER_FAILED, f"iteration {it + 1}: the Newton step is not finite")
         dv = dv.reshape(grid.shape)
         step, phi0 = 1.0, rec.residual
+        best = (float("inf"), None, 0.0)
         while True:
             try:
                 trial = problem.evaluate(st.v + step * dv)
@@ -86,15 +92,25 @@ def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, back
             except NonFiniteIterate:
                 trial, phi = None, float("inf")
             fevals += 1
+            if phi < best[0]:
+                best = (phi, trial, step)
             if not opts.line_search or phi <= (1 - 1e-4 * step) * phi0 or step <= MIN_STEP:
                 break
             step *= 0.5
+        if opts.line_search and not phi <= (1 - 1e-4 * step) * phi0:
+            # where the residual is not differentiable (a density that jumps) no step may decrease it; a few
+            # steps that raise it by at most NONMONOTONE_GROWTH are taken before the level gives up
+            if nonmonotone < NONMONOTONE_STEPS and best[0] <= NONMONOTONE_GROWTH * phi0:
+                nonmonotone += 1
+                phi, trial, step = best
+                log.info("n=%d it=%d: no decrease, non-monotone step %.3g (residual x%.3f)", grid.n, it, step,
+                         phi / phi0)
+            else:
+                return outcome(Status.LINE_SEARCH_FAILED,
+                               f"iteration {it + 1}: no step length down to {MIN_STEP:.1e} reduces the residual "
+                               f"(max |mu - kappa| = {res_max:.2e} > tol = {opts.tol:.1e})", fevals=fevals)
         if trial is None or not np.isfinite(phi):
             return outcome(Status.DIVERGED, f"iteration {it + 1}: the iterate is not finite", fevals=fevals)
-        if opts.line_search and not phi <= (1 - 1e-4 * step) * phi0:
-            return outcome(Status.LINE_SEARCH_FAILED,
-                           f"iteration {it + 1}: no step length down to {MIN_STEP:.1e} reduces the residual "
-                           f"(max |mu - kappa| = {res_max:.2e} > tol = {opts.tol:.1e})", fevals=fevals)
         rec.step = rms(step * dv)
         rec.step_length = step
         rec.function_evaluations = fevals

@@ -105,8 +105,14 @@ class GridResult:
 
     @property
     def under_resolved(self) -> bool:
-        """Whether the estimated vertex error exceeds :data:`UNDER_RESOLVED` times the cell size ``1/n``."""
-        return self.estimate is not None and self.estimate.error > UNDER_RESOLVED / self.n
+        """Whether the estimated vertex error exceeds :data:`UNDER_RESOLVED` times the cell size ``1/n``.
+
+        Also true for a solved system (``n >= 4``) without an estimate: no grid of about ``n/2`` cells could
+        be solved for it, so the density is not resolved there.
+        """
+        if self.estimate is None:
+            return self.n >= 4 and Status(self.status) in (Status.CONVERGED, Status.TANGLED, Status.LEFT_BOX)
+        return self.estimate.error > UNDER_RESOLVED / self.n
 
     @property
     def grid(self) -> Grid:
