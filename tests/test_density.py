@@ -137,3 +137,30 @@ def test_as_density_errors_and_conversions():
     assert d3(np.array([0.1, 0.2, 0.3])) == pytest.approx(1.6)
     with pytest.raises(InputError, match="3-D but dim=2"):
         as_density(d3, 2)
+
+
+@pytest.mark.parametrize("expr, message", [("1e-320", "mass is"), ("1e-310 + 0*x", "mass is"),
+                                           ("1e308 * (1 + x)", "not finite")])
+def test_mass_that_cannot_be_normalised_is_bad_input(expr, message):
+    with pytest.raises(InputError, match=message):
+        mkgrid.solve(expr, n=8)
+
+
+def test_callables_get_read_only_arguments():
+    """A callable that writes into its arguments must not move the grid: it gets read-only views."""
+    def sneaky(x, y):
+        x += 0.1
+        return 1.0 + 0 * x
+
+    with pytest.raises(InputError, match="read-only"):
+        mkgrid.solve(sneaky, n=8)
+    seen = []
+    mkgrid.solve(lambda x, y: seen.append(x.flags.writeable) or 1.0 + 0 * x, n=8)
+    assert seen and not any(seen)
+
+
+def test_callable_errors_are_bad_input():
+    with pytest.raises(InputError, match="ZeroDivisionError"):
+        mkgrid.solve(lambda x, y: 1 / 0, n=8)
+    with pytest.raises(InputError, match="broadcast"):
+        mkgrid.solve(lambda x, y: np.ones(3), n=8)

@@ -52,6 +52,7 @@ from itertools import product
 import numpy as np
 
 from .grid import Grid, reflect_into_box
+from .stencils import hessian
 
 __all__ = ["DualCellAverage", "DualCellDensity", "central_hessian", "extended_density", "extended_gradient"]
 
@@ -89,15 +90,7 @@ def extended_gradient(density, points: np.ndarray, step: float) -> np.ndarray:
 
 def central_hessian(diag: np.ndarray, cross_plus: np.ndarray, cross_minus: np.ndarray) -> np.ndarray:
     r""":math:`\bar H = I + D^2_h v` with the mean of the two cross stencils (the 9-/19-point central Hessian)."""
-    d = diag.shape[-1]
-    H = np.empty(diag.shape[:-1] + (d, d))
-    p = 0
-    for k in range(d):
-        H[..., k, k] = 1.0 + diag[..., k]
-        for l in range(k + 1, d):
-            H[..., k, l] = H[..., l, k] = 0.5 * (cross_plus[..., p] + cross_minus[..., p])
-            p += 1
-    return H
+    return hessian(diag, 0.5 * (cross_plus + cross_minus))
 
 
 def _limiter(delta: np.ndarray, delta0: float) -> tuple[np.ndarray, np.ndarray]:

@@ -93,6 +93,9 @@ def gauss_legendre_mass(fn, dim, *, breakpoints=None, rtol=1e-8, order=10, start
         weights = [g[1] for g in grids]
         value = _tensor_integral(fn, nodes, weights, check)
         evaluations += int(np.prod([len(n) for n in nodes]))
+        if not (np.isfinite(value) and value > np.finfo(float).tiny):
+            raise InputError(f"the density's mass is {value!r}: it must be a positive normal number (a density "
+                             f"below about 1e-300, or overflowing, cannot be scaled to unit mass)")
         if previous is not None:
             err = abs(value - previous) / abs(value)
             log.debug("mass quadrature level %d: %.15g (change %.2e)", level, value, err)
@@ -146,10 +149,29 @@ class Density:
         return f"Density({self.name!r}, dim={self.dim}, scale={self.scale:.6g})"
 
     def evaluate(self, *coords) -> np.ndarray:
-        """Values at coordinate arrays ``x, y[, z]`` (broadcast together)."""
-        with np.errstate(all="ignore"):
-            vals = np.asarray(self.function(*coords), dtype=float)
-        return self.scale * np.broadcast_to(vals, np.broadcast_shapes(*(np.shape(c) for c in coords)))
+        """Values at coordinate arrays ``x, y[, z]`` (broadcast together).
+
+        The function receives read-only views: the arrays are often views of
+        the solver's own vertex positions, and a callable that writes into its
+        arguments would move the grid.  Anything it raises is reported as an
+        :class:`InputError` naming the density.
+        """
+        views = []
+        for c in coords:
+            view = np.asarray(c, dtype=float).view()
+            view.setflags(write=False)
+            views.append(view)
+        try:
+            with np.errstate(all="ignore"):
+                vals = np.asarray(self.function(*views), dtype=float)
+            return self.scale * np.broadcast_to(vals, np.broadcast_shapes(*(np.shape(c) for c in coords)))
+        except InputError:
+            raise
+        except Exception as exc:  # a user's callable: its failure is bad input, named in one line
+            message = " ".join(str(exc).split())[:200]
+            raise InputError(f"density {self.name!r} failed when evaluated ({type(exc).__name__}: {message}); "
+                             f"it is called with read-only arrays x, y[, z] and must return values of their "
+                             f"broadcast shape") from None
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
         """Values at points shaped ``(..., d)``."""
