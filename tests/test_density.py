@@ -164,3 +164,14 @@ def test_callable_errors_are_bad_input():
         mkgrid.solve(lambda x, y: 1 / 0, n=8)
     with pytest.raises(InputError, match="broadcast"):
         mkgrid.solve(lambda x, y: np.ones(3), n=8)
+
+
+def test_positivity_is_checked_finer_than_the_grid():
+    """A dip below zero at an edge midpoint (x = 1/32, y = 0), between the vertices and cell centres of n = 16."""
+    expr = "1 - 1.5*exp(-((x - 1/32)**2 + y**2)/1e-5)"
+    g = Grid(16, 2)
+    dens = as_density(expr, 2)
+    dens.validate_on(g.points)
+    dens.validate_on(g.cell_centres)
+    with pytest.raises(InputError, match=r"not positive at x=0\.03125, y=0 \(a sample point\)"):
+        mkgrid.solve(expr, n=16)

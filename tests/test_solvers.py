@@ -82,14 +82,11 @@ def test_exact_map_3d_second_order():
     print("3-D exact map: max vertex errors", dict(zip(ns, errors)), "order", _fitted_order(ns, errors),
           "times", {k: round(v, 2) for k, v in TIMINGS.items() if k[0] == "3d"})
     assert _fitted_order(ns, errors) >= 1.8
-    # Absolute bounds: 1.5x the max vertex errors measured with the default solve (default tol) of this exact
-    # map, with f sampled at the moved vertex as in the thesis: 1.490e-3 (N = 16), 3.713e-4 (N = 32) (and
-    # 4.40e-3 at N = 8).  With f from the dual-cell mean of rho' (option average_density) the measured errors
-    # are 3.183e-3 and 7.681e-4, second order as well but with a larger constant.
-    averaged = getattr(r.options, "average_density", False)
-    measured = (3.183e-3, 7.681e-4) if averaged else (1.490e-3, 3.713e-4)
-    for n, err, ref in zip(ns, errors, measured):
-        assert err < 1.5 * ref, (n, err, ref, averaged)
+    # Absolute bounds: 1.5x the max vertex errors measured with the default solve (default tol, the dual-cell
+    # density of mkgrid.averaging) of this exact map: 1.646e-3 (N = 16), 3.713e-4 (N = 32).  With f sampled at
+    # the moved vertex as in the thesis (average_density=False) they were 1.490e-3 and 3.713e-4.
+    for n, err, ref in zip(ns, errors, (1.646e-3, 3.713e-4)):
+        assert err < 1.5 * ref, (n, err, ref)
 
 
 # ---------------------------------------------------------------------------

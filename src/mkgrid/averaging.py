@@ -63,6 +63,8 @@ FACE_STEEPNESS = 0.05
 
 def extended_density(density, points: np.ndarray) -> np.ndarray:
     """ρ′ at ``points`` (shape ``(..., d)``), extended outside the unit box by even reflection."""
+    if points.size and points.min() >= 0.0 and points.max() <= 1.0:
+        return density(points)
     return density(reflect_into_box(points))
 
 
@@ -222,8 +224,13 @@ class DualCellAverage:
         for q in product(range(2), repeat=self.grid.dim):
             yield [self._gauss[idx[k], q[k]] for k in range(self.grid.dim)]
 
-    def __call__(self, vertices: np.ndarray, H: np.ndarray, *, derivatives: bool = False) -> DualCellDensity:
-        r"""The density of every vertex's dual cell at moved vertices ``vertices`` and central Hessians ``H``."""
+    def __call__(self, vertices: np.ndarray, H, *, derivatives: bool = False) -> DualCellDensity:
+        r"""The density of every vertex's dual cell at moved vertices ``vertices``.
+
+        ``H`` is the central Hessian :math:`\bar H` (shape ``grid.shape + (d, d)``)
+        or the second differences ``(diag, cross_plus, cross_minus)`` it is made
+        from; then it is formed only at the vertices that need it.
+        """
         grid, h, d = self.grid, self.grid.h, self.grid.dim
         rho = extended_density(self.density, vertices)
         grad = dH = None
@@ -235,7 +242,11 @@ class DualCellAverage:
             return DualCellDensity(rho, grad, dH, 0)
         idx = np.unravel_index(screened, grid.shape)
         V = vertices.reshape(-1, d)[screened]
-        HS = H.reshape(-1, d, d)[screened]
+        if isinstance(H, tuple):
+            diag, cp, cm = (a.reshape(-1, a.shape[-1])[screened] for a in H)
+            HS = central_hessian(diag, cp, cm)
+        else:
+            HS = H.reshape(-1, d, d)[screened]
         mean = 0.0
         for xi in self._nodes(idx):
             mean = mean + extended_density(self.density, V + _offsets(HS, xi, h))

@@ -218,6 +218,19 @@ class Density:
         self.check_values(vals, points, where)
         return vals
 
+    def validate_lattice(self, cells: int, where: str = " (a sample point)", chunk: int = 2_000_000) -> None:
+        """Check the density on the lattice of ``2 * cells`` intervals per axis, in slabs of about ``chunk`` points.
+
+        For a grid of ``cells`` cells per side this samples every vertex, cell
+        centre and edge and face midpoint: a sample finer than the grid.
+        """
+        x = np.linspace(0.0, 1.0, 2 * cells + 1)
+        rest = x.size ** (self.dim - 1)
+        step = max(1, chunk // rest)
+        for s in range(0, x.size, step):
+            mesh = np.meshgrid(x[s:s + step], *([x] * (self.dim - 1)), indexing="ij")
+            self.check_values(self.evaluate(*mesh), mesh, where)
+
     def mass(self) -> MassResult:
         """Mass of the (scaled) density, cached; every quadrature node is checked."""
         if self._mass is None:

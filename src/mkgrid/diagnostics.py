@@ -34,6 +34,8 @@ from itertools import product
 
 import numpy as np
 
+from .controls import _det  # closed-form 2x2 / 3x3 determinants: numpy's batched LU is 20x slower
+
 __all__ = ["Diagnostics", "cell_jacobian", "corner_jacobians", "cell_centres", "global_displacement",
            "equidistribution_error", "outside_vertices", "diagnose"]
 
@@ -66,7 +68,7 @@ def cell_jacobian(vertices: np.ndarray) -> np.ndarray:
     d = vertices.shape[-1]
     n = vertices.shape[0] - 1
     J = np.stack([_edge_mean(vertices, b) * n for b in range(d)], axis=-1)  # [..., a, b]
-    return np.linalg.det(J)
+    return _det(J)
 
 
 def corner_jacobians(vertices: np.ndarray) -> np.ndarray:
@@ -98,7 +100,7 @@ def corner_jacobians(vertices: np.ndarray) -> np.ndarray:
             other[k] = 1 - other[k]
             sl = tuple(slice(c, vertices.shape[j] - 1 + c) for j, c in enumerate(other))
             edges.append((1 - 2 * corner[k]) * (vertices[sl] - p0) * n)
-        out.append(np.linalg.det(np.stack(edges, axis=-1)))
+        out.append(_det(np.stack(edges, axis=-1)))
     return np.stack(out)
 
 

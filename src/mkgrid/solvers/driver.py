@@ -188,8 +188,8 @@ def solve(density=1, *, n: int = 80, dim: int | None = None, method: str = "newt
             raise InputError("initial_potential contains non-finite values")
         v0 = u0 - grid.quadratic()
     dens = as_density(density, dim)
-    dens.validate_on(grid.points, " (a grid vertex)")
-    dens.validate_on(grid.cell_centres, " (a cell centre)")
+    # a sample finer than the grid: vertices, cell centres, edge and face midpoints
+    dens.validate_lattice(grid.n)
     t0 = time.perf_counter()
     # start-up, not solve: import PyAMG and load the compiled kernels before the clock starts
     preload()

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..averaging import DualCellAverage, central_hessian, extended_density, extended_gradient
+from ..averaging import DualCellAverage, extended_density, extended_gradient
 from ..controls import ControlField, optimal_controls
 from ..density import Density
 from ..grid import Grid
@@ -74,7 +74,7 @@ class Problem:
         vertices = self.grid.points + gradient(v, h)
         diag, cp, cm = second_differences(v, h)
         if self.averager is not None:
-            rho = self.averager(vertices, central_hessian(diag, cp, cm)).value
+            rho = self.averager(vertices, (diag, cp, cm)).value
         else:
             rho = extended_density(self.density, vertices)
         if not np.all(np.isfinite(rho) & (rho > 0)):
@@ -95,8 +95,7 @@ class Problem:
         grid = self.grid
         weight = state.field.source / grid.dim / state.rho
         if self.averager is not None:
-            H = central_hessian(*second_differences(state.v, grid.h))
-            dual = self.averager(state.vertices, H, derivatives=True)
+            dual = self.averager(state.vertices, second_differences(state.v, grid.h), derivatives=True)
             grad, dH = dual.gradient, dual.hessian_derivative
             C = weight[..., None, None] * 0.5 * (dH + np.swapaxes(dH, -1, -2))
         else:
@@ -114,12 +113,18 @@ class Problem:
         """``A + t C`` with the largest ``t`` in (1, 1/2, 1/4, 0) that keeps the stencil monotone at each vertex."""
         if C is None:
             return A
+        where = np.flatnonzero(np.any(C.reshape(C.shape[:-2] + (-1,)) != 0, axis=-1))
+        if where.size == 0:
+            return A
+        d = A.shape[-1]
         out = A.copy()
-        todo = np.ones(A.shape[:-2], dtype=bool)
+        a, c = A.reshape(-1, d, d)[where], C.reshape(-1, d, d)[where]
+        todo = np.ones(where.size, dtype=bool)
+        flat = out.reshape(-1, d, d)
         for t in (1.0, 0.5, 0.25):
-            trial = A + t * C
+            trial = a + t * c
             ok = todo & ~monotone_violations(trial) & np.all(np.diagonal(trial, axis1=-2, axis2=-1) > 0, axis=-1)
-            out[ok] = trial[ok]
+            flat[where[ok]] = trial[ok]
             todo &= ~ok
         return out
 
