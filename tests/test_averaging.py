@@ -81,7 +81,8 @@ def test_derivatives_of_the_dual_cell_density():
     rng = np.random.default_rng(1)
     V = g.points + 0.01 * rng.standard_normal(g.shape + (2,)) * (g.points * (1 - g.points))
     H = np.broadcast_to(np.eye(2), g.shape + (2, 2)) + 0.1 * np.array([[1.0, 0.3], [0.3, -0.5]])
-    out = avg(V, H, derivatives=True)
+    out = avg(V, H)
+    gradient, hessian_derivative = avg.derivatives(V, out)
     assert np.abs(out.value / dens(V) - 1).max() > 0.05  # the mean is in use on the face x = 0
     eps = 1e-6
     for k in range(2):
@@ -90,12 +91,12 @@ def test_derivatives_of_the_dual_cell_density():
         fd = (avg(V + dV, H).value - avg(V - dV, H).value) / (2 * eps)
         # face vertices do not move along the normal (the extension has a kink there): tangential parts only
         moving = ~g.boundary_normal_mask(k)
-        assert np.abs(out.gradient[..., k] - fd)[moving].max() < 1e-5 * np.abs(fd).max()
+        assert np.abs(gradient[..., k] - fd)[moving].max() < 1e-5 * np.abs(fd).max()
         for l in range(2):
             dH = np.zeros_like(H)
             dH[..., k, l] = eps
             fd = (avg(V, H + dH).value - avg(V, H - dH).value) / (2 * eps)
-            assert np.abs(out.hessian_derivative[..., k, l] - fd).max() < 1e-5 * max(np.abs(fd).max(), 1.0)
+            assert np.abs(hessian_derivative[..., k, l] - fd).max() < 1e-5 * max(np.abs(fd).max(), 1.0)
 
 
 @pytest.mark.parametrize("average", [True, False])

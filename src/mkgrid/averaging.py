@@ -112,25 +112,28 @@ def _offsets(H: np.ndarray, xi: list[np.ndarray], h: float) -> np.ndarray:
 
 @dataclass
 class DualCellDensity:
-    r"""The density of every vertex's dual cell and, optionally, its derivatives.
+    r"""The density of every vertex's dual cell, and what its derivatives need.
 
     Attributes
     ----------
     value : ndarray, shape ``grid.shape``
         :math:`\rho_i`.
-    gradient : ndarray, shape ``grid.shape + (d,)``, or None
-        :math:`\partial\rho_i/\partial x'_i`.
-    hessian_derivative : ndarray, shape ``grid.shape + (d, d)``, or None
-        :math:`\partial\rho_i/\partial\bar H_{kl}` (not symmetrised).
     averaged : int
         Vertices where the mean dominates (:math:`|\delta| > \delta_0`): the
         density is not resolved by the grid there.
+    screened, delta0, centre, mean, hessians : ndarray
+        At the screened vertices (flat indices): their :math:`\delta_0`, point
+        value, Gauss mean and central Hessian, kept for
+        :meth:`DualCellAverage.derivatives`.
     """
 
     value: np.ndarray
-    gradient: np.ndarray | None
-    hessian_derivative: np.ndarray | None
     averaged: int
+    screened: np.ndarray
+    delta0: np.ndarray
+    centre: np.ndarray
+    mean: np.ndarray
+    hessians: np.ndarray
 
 
 class DualCellAverage:
@@ -224,7 +227,7 @@ class DualCellAverage:
         for q in product(range(2), repeat=self.grid.dim):
             yield [self._gauss[idx[k], q[k]] for k in range(self.grid.dim)]
 
-    def __call__(self, vertices: np.ndarray, H, *, derivatives: bool = False) -> DualCellDensity:
+    def __call__(self, vertices: np.ndarray, H) -> DualCellDensity:
         r"""The density of every vertex's dual cell at moved vertices ``vertices``.
 
         ``H`` is the central Hessian :math:`\bar H` (shape ``grid.shape + (d, d)``)
@@ -233,13 +236,10 @@ class DualCellAverage:
         """
         grid, h, d = self.grid, self.grid.h, self.grid.dim
         rho = extended_density(self.density, vertices)
-        grad = dH = None
-        if derivatives:
-            grad = extended_gradient(self.density, vertices, h / 4)
-            dH = np.zeros(vertices.shape + (d,))
         screened, delta0 = self._screened(rho)
+        empty = np.zeros(0)
         if screened.size == 0:
-            return DualCellDensity(rho, grad, dH, 0)
+            return DualCellDensity(rho, 0, screened, empty, empty, empty, np.zeros((0, d, d)))
         idx = np.unravel_index(screened, grid.shape)
         V = vertices.reshape(-1, d)[screened]
         if isinstance(H, tuple):
@@ -253,23 +253,37 @@ class DualCellAverage:
         mean = mean / 2**d
         centre = rho.reshape(-1)[screened]
         delta = 1.0 - centre / mean
-        g_of, dg = _limiter(delta, delta0)
-        rho.reshape(-1)[screened] = centre + g_of * mean
-        if derivatives:
-            # the mean's derivatives (2d evaluations per Gauss point) only where it has weight
-            a_c, a_m = 1.0 - dg, g_of + dg * centre / mean
-            use = np.flatnonzero(np.abs(a_m) > 1e-4)
-            flat_g, flat_dH = grad.reshape(-1, d), dH.reshape(-1, d, d)
-            flat_g[screened] *= a_c[:, None]
-            flat_dH[screened] *= a_c[:, None, None]
-            if use.size:
-                sub = tuple(i[use] for i in idx)
-                g_mean, dH_mean = 0.0, 0.0
-                for xi in self._nodes(sub):
-                    g = extended_gradient(self.density, V[use] + _offsets(HS[use], xi, h), h / 4)
-                    g_mean = g_mean + g
-                    dH_mean = dH_mean + h * g[:, :, None] * np.stack(xi, axis=-1)[:, None, :]
-                rows = screened[use]
-                flat_g[rows] += a_m[use, None] * g_mean / 2**d
-                flat_dH[rows] += a_m[use, None, None] * dH_mean / 2**d
-        return DualCellDensity(rho, grad, dH, int(np.sum(np.abs(delta) > delta0)))
+        rho.reshape(-1)[screened] = centre + _limiter(delta, delta0)[0] * mean
+        return DualCellDensity(rho, int(np.sum(np.abs(delta) > delta0)), screened, delta0, centre, mean, HS)
+
+    def derivatives(self, vertices: np.ndarray, dual: DualCellDensity) -> tuple[np.ndarray, np.ndarray]:
+        r""":math:`\partial\rho_i/\partial x'_i` (shape ``grid.shape + (d,)``) and
+        :math:`\partial\rho_i/\partial\bar H` (shape ``grid.shape + (d, d)``, not symmetrised) of ``dual``.
+
+        :math:`\partial\rho_i = (1 - g')\,\partial\rho' + (g + g'\rho'/\bar\rho)\,\partial\bar\rho`;
+        the mean's own derivatives (2d evaluations per Gauss point) only where
+        its weight exceeds 1e-4.
+        """
+        grid, h, d = self.grid, self.grid.h, self.grid.dim
+        grad = extended_gradient(self.density, vertices, h / 4)
+        dH = np.zeros(vertices.shape + (d,))
+        if dual.screened.size == 0:
+            return grad, dH
+        delta = 1.0 - dual.centre / dual.mean
+        g_of, dg = _limiter(delta, dual.delta0)
+        a_c, a_m = 1.0 - dg, g_of + dg * dual.centre / dual.mean
+        flat_g, flat_dH = grad.reshape(-1, d), dH.reshape(-1, d, d)
+        flat_g[dual.screened] *= a_c[:, None]
+        use = np.flatnonzero(np.abs(a_m) > 1e-4)
+        if use.size:
+            sub = tuple(i[use] for i in np.unravel_index(dual.screened, grid.shape))
+            V = vertices.reshape(-1, d)[dual.screened[use]]
+            g_mean, dH_mean = 0.0, 0.0
+            for xi in self._nodes(sub):
+                g = extended_gradient(self.density, V + _offsets(dual.hessians[use], xi, h), h / 4)
+                g_mean = g_mean + g
+                dH_mean = dH_mean + h * g[:, :, None] * np.stack(xi, axis=-1)[:, None, :]
+            rows = dual.screened[use]
+            flat_g[rows] += a_m[use, None] * g_mean / 2**d
+            flat_dH[rows] += a_m[use, None, None] * dH_mean / 2**d
+        return grad, dH

@@ -47,12 +47,21 @@ def _solve_level(grid: Grid, density: Density, opts, v0: np.ndarray, timer: Time
     return cont, backend
 
 
+#: the level N/2 that gives the error estimate is solved to this multiple of its default tolerance: measured,
+#: the estimate is unchanged to 3 digits against the default tolerance (BFO map, N = 32, 128), at 100x it moves 7 %
+ESTIMATE_TOL_FACTOR = 10.0
+
+
+def _estimate_tol(n: int) -> float:
+    return ESTIMATE_TOL_FACTOR * default_tol(n)
+
+
 def _nested_solve(grid: Grid, density: Density, opts, timer: Timer, coarse_history: list, v0=None):
     """Coarse-to-fine Newton: every level starts from the cubic interpolation of the next coarser solution.
 
-    The level below the finest is solved to the default tolerance of its size
-    (it gives the error estimate, :func:`_estimate`), the others to
-    ``coarse_tol``.  A level that fails gives the next one no guess
+    The level below the finest is solved to :data:`ESTIMATE_TOL_FACTOR` times
+    the default tolerance of its size (it gives the error estimate,
+    :func:`_estimate`), the others to ``coarse_tol``.  A level that fails gives the next one no guess
     (it starts from the identity).
 
     Returns
@@ -68,7 +77,7 @@ def _nested_solve(grid: Grid, density: Density, opts, timer: Timer, coarse_histo
     v = np.zeros(grids[0].shape) if v0 is None else v0
     for i, g in enumerate(grids):
         below = len(grids) - 1 - i
-        tol = opts.tol if below == 0 else max(opts.tol, default_tol(g.n) if below == 1 else opts.coarse_tol)
+        tol = opts.tol if below == 0 else max(opts.tol, _estimate_tol(g.n) if below == 1 else opts.coarse_tol)
         out, backend = _solve_level(g, density, replace(opts, tol=tol), v, timer)
         levels.append((g, out))
         if below:
@@ -99,7 +108,7 @@ def _estimate(grid: Grid, density: Density, opts, timer: Timer, levels: list, fi
         if m < 2 or m >= grid.n:
             continue
         if m not in solved:
-            out, _, _ = _nested_solve(Grid(m, grid.dim), density, replace(newton, tol=default_tol(m)), timer, [])
+            out, _, _ = _nested_solve(Grid(m, grid.dim), density, replace(newton, tol=_estimate_tol(m)), timer, [])
             if not out.converged:
                 continue
             solved[m] = out

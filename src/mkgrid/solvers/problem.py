@@ -28,6 +28,7 @@ class State:
     vertices: np.ndarray
     field: ControlField
     rho: np.ndarray
+    dual: object = None
 
     @property
     def value(self) -> np.ndarray:
@@ -73,15 +74,17 @@ class Problem:
             raise NonFiniteIterate("the potential has non-finite values")
         vertices = self.grid.points + gradient(v, h)
         diag, cp, cm = second_differences(v, h)
+        dual = None
         if self.averager is not None:
-            rho = self.averager(vertices, (diag, cp, cm)).value
+            dual = self.averager(vertices, (diag, cp, cm))
+            rho = dual.value
         else:
             rho = extended_density(self.density, vertices)
         if not np.all(np.isfinite(rho) & (rho > 0)):
             self.density.check_values(rho, vertices, " (near a moved vertex)")
         field = optimal_controls(diag, cp, cm, 1.0 / rho)
         self.timer.controls += time.perf_counter() - t
-        return State(v, vertices, field, rho)
+        return State(v, vertices, field, rho, dual)
 
     def _linearisation(self, state: State):
         r"""Drift :math:`-\beta` and control correction :math:`C`: the dependence of :math:`\bar\rho` on
@@ -95,8 +98,7 @@ class Problem:
         grid = self.grid
         weight = state.field.source / grid.dim / state.rho
         if self.averager is not None:
-            dual = self.averager(state.vertices, second_differences(state.v, grid.h), derivatives=True)
-            grad, dH = dual.gradient, dual.hessian_derivative
+            grad, dH = self.averager.derivatives(state.vertices, state.dual)
             C = weight[..., None, None] * 0.5 * (dH + np.swapaxes(dH, -1, -2))
         else:
             # a quarter-cell central difference: accurate for smooth densities
