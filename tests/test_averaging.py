@@ -82,7 +82,9 @@ def test_derivatives_of_the_dual_cell_density():
     V = g.points + 0.01 * rng.standard_normal(g.shape + (2,)) * (g.points * (1 - g.points))
     H = np.broadcast_to(np.eye(2), g.shape + (2, 2)) + 0.1 * np.array([[1.0, 0.3], [0.3, -0.5]])
     out = avg(V, H)
-    gradient, hessian_derivative = avg.derivatives(V, out)
+    gradient, rows = avg.derivatives(V, out)
+    hessian_derivative = np.zeros(g.shape + (2, 2))
+    hessian_derivative.reshape(-1, 2, 2)[out.screened] = rows
     assert np.abs(out.value / dens(V) - 1).max() > 0.05  # the mean is in use on the face x = 0
     eps = 1e-6
     for k in range(2):

@@ -75,10 +75,13 @@ def extended_gradient(density, points: np.ndarray, step: float) -> np.ndarray:
     differences with ``step`` inside the box, one-sided within ``step`` of a
     face (a difference across the face would see the kink of the extension).
     """
-    inside = reflect_into_box(points)
-    # the reflection across a face flips the normal derivative; points on the box (faces included) keep theirs
-    in_box = (points >= 0.0) & (points <= 1.0)
-    sign = np.where(in_box | (np.mod(np.floor(points), 2.0) == 0.0), 1.0, -1.0)
+    if points.size and points.min() >= 0.0 and points.max() <= 1.0:
+        inside, sign = points, 1.0
+    else:
+        inside = reflect_into_box(points)
+        # the reflection across a face flips the normal derivative; points on the box (faces included) keep theirs
+        in_box = (points >= 0.0) & (points <= 1.0)
+        sign = np.where(in_box | (np.mod(np.floor(points), 2.0) == 0.0), 1.0, -1.0)
     if hasattr(density, "gradient"):
         return sign * density.gradient(inside)
     out = np.empty(points.shape)
@@ -258,7 +261,10 @@ class DualCellAverage:
 
     def derivatives(self, vertices: np.ndarray, dual: DualCellDensity) -> tuple[np.ndarray, np.ndarray]:
         r""":math:`\partial\rho_i/\partial x'_i` (shape ``grid.shape + (d,)``) and
-        :math:`\partial\rho_i/\partial\bar H` (shape ``grid.shape + (d, d)``, not symmetrised) of ``dual``.
+        :math:`\partial\rho_i/\partial\bar H` (not symmetrised) of ``dual``.
+
+        The second is zero but at the screened vertices and returned for those
+        only, shaped ``(len(dual.screened), d, d)`` in their order.
 
         :math:`\partial\rho_i = (1 - g')\,\partial\rho' + (g + g'\rho'/\bar\rho)\,\partial\bar\rho`;
         the mean's own derivatives (2d evaluations per Gauss point) only where
@@ -266,13 +272,13 @@ class DualCellAverage:
         """
         grid, h, d = self.grid, self.grid.h, self.grid.dim
         grad = extended_gradient(self.density, vertices, h / 4)
-        dH = np.zeros(vertices.shape + (d,))
+        dH = np.zeros((dual.screened.size, d, d))
         if dual.screened.size == 0:
             return grad, dH
         delta = 1.0 - dual.centre / dual.mean
         g_of, dg = _limiter(delta, dual.delta0)
         a_c, a_m = 1.0 - dg, g_of + dg * dual.centre / dual.mean
-        flat_g, flat_dH = grad.reshape(-1, d), dH.reshape(-1, d, d)
+        flat_g = grad.reshape(-1, d)
         flat_g[dual.screened] *= a_c[:, None]
         use = np.flatnonzero(np.abs(a_m) > 1e-4)
         if use.size:
@@ -283,7 +289,6 @@ class DualCellAverage:
                 g = extended_gradient(self.density, V + _offsets(dual.hessians[use], xi, h), h / 4)
                 g_mean = g_mean + g
                 dH_mean = dH_mean + h * g[:, :, None] * np.stack(xi, axis=-1)[:, None, :]
-            rows = dual.screened[use]
-            flat_g[rows] += a_m[use, None] * g_mean / 2**d
-            flat_dH[rows] += a_m[use, None, None] * dH_mean / 2**d
+            flat_g[dual.screened[use]] += a_m[use, None] * g_mean / 2**d
+            dH[use] = a_m[use, None, None] * dH_mean / 2**d
         return grad, dH

@@ -93,13 +93,15 @@ class Problem:
         :math:`\partial\mu/\partial\bar\rho = -s/\bar\rho` with
         :math:`s = (\det A f)^{1/d}`, so
         :math:`\beta = (s/\bar\rho)\,\partial\bar\rho/\partial x'` and
-        :math:`C = (s/\bar\rho)\,\partial\bar\rho/\partial\bar H` (symmetrised).
+        :math:`C = (s/\bar\rho)\,\partial\bar\rho/\partial\bar H` (symmetrised), returned
+        as ``(rows, C at those rows)``: it vanishes wherever the point value is used.
         """
         grid = self.grid
         weight = state.field.source / grid.dim / state.rho
         if self.averager is not None:
             grad, dH = self.averager.derivatives(state.vertices, state.dual)
-            C = weight[..., None, None] * 0.5 * (dH + np.swapaxes(dH, -1, -2))
+            rows = state.dual.screened
+            C = (rows, weight.reshape(-1)[rows, None, None] * 0.5 * (dH + np.swapaxes(dH, -1, -2)))
         else:
             # a quarter-cell central difference: accurate for smooth densities
             # and bounded by ~jump/h where the density jumps (Example 6)
@@ -111,16 +113,17 @@ class Problem:
         return -beta, C
 
     @staticmethod
-    def _monotone_sum(A: np.ndarray, C: np.ndarray | None) -> np.ndarray:
-        """``A + t C`` with the largest ``t`` in (1, 1/2, 1/4, 0) that keeps the stencil monotone at each vertex."""
-        if C is None:
+    def _monotone_sum(A: np.ndarray, C) -> np.ndarray:
+        """``A + t C`` with the largest ``t`` in (1, 1/2, 1/4, 0) that keeps the stencil monotone at each vertex.
+
+        ``C`` is ``None`` or ``(rows, values)``: flat vertex indices and the correction there.
+        """
+        if C is None or C[0].size == 0:
             return A
-        where = np.flatnonzero(np.any(C.reshape(C.shape[:-2] + (-1,)) != 0, axis=-1))
-        if where.size == 0:
-            return A
+        where, c = C
         d = A.shape[-1]
         out = A.copy()
-        a, c = A.reshape(-1, d, d)[where], C.reshape(-1, d, d)[where]
+        a = A.reshape(-1, d, d)[where]
         todo = np.ones(where.size, dtype=bool)
         flat = out.reshape(-1, d, d)
         for t in (1.0, 0.5, 0.25):
