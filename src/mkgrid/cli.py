@@ -200,6 +200,9 @@ def _print_summary(result, label: str, files: list) -> None:
     print(f"  Error: {d.error:.3e}   d^(1/{result.dim}): {d.displacement_root:.4f}   "
           f"iterations: {result.iterations}   function evaluations: {result.function_evaluations}   "
           f"wall time: {result.timings['wall_time']:.3g} s")
+    if result.estimated_error is not None:
+        print(f"  estimated vertex error: {result.estimated_error:.2e} ({result.estimated_error * result.n:.2g} of a "
+              f"cell)   smallest corner Jacobian: {d.min_corner_jacobian:.3g}   tangled cells: {d.tangled_cells}")
     print("  files: " + ", ".join(str(f) for f in files))
 
 

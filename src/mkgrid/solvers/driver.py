@@ -125,7 +125,8 @@ def _usable(out, st, diagnostics) -> tuple[Status, str]:
         return Status.DIVERGED, f"{out.message}, but the grid has non-finite vertices"
     if diagnostics.tangled_cells:
         return Status.TANGLED, (f"{out.message}, but {diagnostics.tangled_cells} cells are tangled (smallest corner "
-                                f"Jacobian {diagnostics.min_corner_jacobian:.3g}): the grid is not usable")
+                                f"Jacobian {diagnostics.min_corner_jacobian:.3g}): the grid is not usable; a smoother "
+                                f"density or a larger n may help")
     if diagnostics.outside_vertices:
         return Status.LEFT_BOX, f"{out.message}, but {diagnostics.outside_vertices} vertices lie outside the box"
     return status, out.message
