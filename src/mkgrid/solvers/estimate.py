@@ -13,16 +13,17 @@ tensor cubic splines where :math:`N` is odd), and
 
 the Richardson estimate of a second-order error.  Measured against exact maps
 (``tests/test_estimate.py``) the ratio of :math:`\eta` to the true maximum
-vertex error lies in [0.9, 1.7] for the smooth exact maps at N = 8 ... 128 (2-D
-and 3-D) and in [1.1, 2.3] for the ramps 1 + Kx (K = 1 ... 1000,
+vertex error lies in [0.68, 1.8] for the smooth exact maps at N = 8 ... 128
+(2-D and 3-D) and in [0.66, 1.5] for the ramps 1 + Kx (K = 1 ... 1000,
 N = 16 ... 256), whose square-root boundary layer, thinner than a cell for
 K >= 20, makes the error fall like :math:`h^{1/2}` only: there the
 interpolation error of the coarse map adds to the difference and keeps the
-estimate honest.  Comparing at the coarse
-vertices only, or fitting the observed order from a third level, was tried
-and rejected: both missed by factors 4-12 on the pre-asymptotic grids
-N = 8 ... 32 of the smooth maps, where the error does not yet decrease
-monotonically.
+estimate honest.  Comparing at the common
+vertices only (ratios down to 0.36 on the ramps, whose largest error sits at
+vertex 1) or fitting the observed order from a third level (ratios 9-12 on
+the pre-asymptotic grids N = 8, 32 of the smooth maps, where the error does
+not yet decrease monotonically) were tried and rejected
+(``docs/scripts/hard_density_choices.py``).
 
 This is an estimate, not a bound.
 """
