@@ -13,8 +13,8 @@ tensor cubic splines where :math:`N` is odd), and
 
 the Richardson estimate of a second-order error.  Measured against exact maps
 (``tests/test_estimate.py``) the ratio of :math:`\eta` to the true maximum
-vertex error lies in [0.68, 1.8] for the smooth exact maps at N = 8 ... 128
-(2-D and 3-D) and in [0.66, 1.5] for the ramps 1 + Kx (K = 1 ... 1000,
+vertex error lies in [1.07, 1.83] for the smooth exact maps at N = 8 ... 128
+(2-D and 3-D) and in [0.74, 1.48] for the ramps 1 + Kx (K = 1 ... 1000,
 N = 16 ... 256), whose square-root boundary layer, thinner than a cell for
 K >= 20, makes the error fall like :math:`h^{1/2}` only: there the
 interpolation error of the coarse map adds to the difference and keeps the
