@@ -178,19 +178,6 @@ class Density:
         points = np.asarray(points, dtype=float)
         return self.evaluate(*(points[..., k] for k in range(self.dim)))
 
-    def log_gradient(self, points: np.ndarray, step: float = 1e-6) -> np.ndarray:
-        r""":math:`\nabla \log\rho'` at ``points`` by central differences (clipped to the box)."""
-        points = np.asarray(points, dtype=float)
-        coords = [points[..., k] for k in range(self.dim)]
-        out = np.empty(points.shape)
-        for k in range(self.dim):
-            hi = np.minimum(coords[k] + step, 1.0)
-            lo = np.maximum(coords[k] - step, 0.0)
-            up = self.evaluate(*coords[:k], hi, *coords[k + 1:])
-            down = self.evaluate(*coords[:k], lo, *coords[k + 1:])
-            out[..., k] = np.log(up / down) / (hi - lo)
-        return out
-
     # -- validation and normalisation ------------------------------------
 
     def check_values(self, values: np.ndarray, points: np.ndarray | Sequence[np.ndarray], where: str = "") -> None:
