@@ -61,11 +61,14 @@ _T = 0.5 / np.sqrt(3.0)  # two-point Gauss nodes on [-1/2, 1/2]
 FACE_STEEPNESS = 0.05
 
 
+def _all_inside(points: np.ndarray) -> bool:
+    """Whether every point lies in the closed unit box (then no reflection work is needed)."""
+    return bool(points.size) and points.min() >= 0.0 and points.max() <= 1.0
+
+
 def extended_density(density, points: np.ndarray) -> np.ndarray:
     """ρ′ at ``points`` (shape ``(..., d)``), extended outside the unit box by even reflection."""
-    if points.size and points.min() >= 0.0 and points.max() <= 1.0:
-        return density(points)
-    return density(reflect_into_box(points))
+    return density(points if _all_inside(points) else reflect_into_box(points))
 
 
 def extended_gradient(density, points: np.ndarray, step: float) -> np.ndarray:
@@ -75,7 +78,7 @@ def extended_gradient(density, points: np.ndarray, step: float) -> np.ndarray:
     differences with ``step`` inside the box, one-sided within ``step`` of a
     face (a difference across the face would see the kink of the extension).
     """
-    if points.size and points.min() >= 0.0 and points.max() <= 1.0:
+    if _all_inside(points):
         inside, sign = points, 1.0
     else:
         inside = reflect_into_box(points)
