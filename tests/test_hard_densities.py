@@ -135,3 +135,19 @@ def test_sharp_corner_peak_fails_honestly():
         assert d.outside_vertices > 0 and d.tangled_cells == 0
     report = r.report()
     assert report["converged"] is False and report["status"] == str(r.status)
+
+
+@pytest.mark.parametrize("method", ["newton", "thesis"])
+def test_a_failing_linear_solver_is_a_status_not_a_traceback(monkeypatch, method):
+    """Every method turns a linear-solver breakdown into linear_solver_failed (exit 7)."""
+    from mkgrid import linalg
+
+    def broken(self, matrix):
+        raise linalg.LinearSolverError("BiCGSTAB failed: relative residual 3 after 200 iterations (asked 1.0e-02)")
+
+    monkeypatch.setattr(linalg.MultigridSolver, "setup", broken)
+    monkeypatch.setattr(linalg.DirectSolver, "setup", broken)
+    r = mkgrid.solve(1, n=16, method=method, continuation=False) if method == "newton" else \
+        mkgrid.solve(1, n=16, method=method)
+    assert r.status == "linear_solver_failed" and r.exit_code == 7 and not r.converged
+    assert "BiCGSTAB failed" in r.message

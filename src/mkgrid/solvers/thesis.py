@@ -17,8 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..linalg import LinearSolverError
 from .options import ThesisOptions
-from .problem import Problem, rms
+from .problem import NonFiniteIterate, Problem, rms
 from .result import IterationRecord, Outcome
 from .status import Status
 
@@ -165,7 +166,11 @@ def thesis_algorithm(problem: Problem, opts: ThesisOptions, v0: np.ndarray, back
         dR = reading.residual(R - R_prev) if R_prev is not None else np.inf
         K = problem.matrix(st)
         while True:
-            dv = _regularised_step(problem, backend, K, R, lam)  # step 6
+            try:
+                dv = _regularised_step(problem, backend, K, R, lam)  # step 6
+            except LinearSolverError as e:
+                return _done(st, Status.LINEAR_SOLVER_FAILED, f"iteration {m}: {e} (lambda = {lam:.0e})",
+                             m, fevals, history)
             rec.step, rec.lam = rms(dv), lam
             if observer is not None:
                 observer("trial", m=m, step=dv, lam=lam)
@@ -177,10 +182,13 @@ def thesis_algorithm(problem: Problem, opts: ThesisOptions, v0: np.ndarray, back
                 rule = (f"||R(m) - R(m-1)|| = {dR:.2e}" if dR <= tol else f"||U(m+1) - U(m)|| = {step:.2e}")
                 return _done(st, Status.CONVERGED, f"{rule} <= tol = {tol:.1e} after {m} iterations "
                              f"(||R|| = {nR:.2e}, mean R = {np.mean(R):.2e})", m, fevals, history)
-            trial = problem.evaluate(st.v + dv)
+            try:
+                trial = problem.evaluate(st.v + dv)
+            except NonFiniteIterate:
+                trial = None
             fevals += 1
             rec.function_evaluations = fevals
-            if not np.all(np.isfinite(trial.value)):
+            if trial is None or not np.all(np.isfinite(trial.value)):
                 return _done(st, Status.DIVERGED, f"non-finite residual at iteration {m + 1}", m, fevals, history)
             if reading.residual(trial.value) < nR - margin:
                 decision = "accept"
