@@ -89,7 +89,8 @@ def _nested_solve(grid: Grid, density: Density, opts, timer: Timer, coarse_histo
 def _run(grid: Grid, density: Density, method: str, opts, timer: Timer, coarse_history: list,
          v0: np.ndarray | None = None):
     if method == "thesis":
-        problem = Problem(grid, density, timer, average=getattr(opts, "average_density", False))
+        # Algorithm 1 keeps the thesis's point value of the density
+        problem = Problem(grid, density, timer, average=False)
         backend = make_linear_solver(opts.linear_solver, grid.n, grid.dim)
         return thesis_algorithm(problem, opts, np.zeros(grid.shape) if v0 is None else v0, backend), backend, []
     return _nested_solve(grid, density, opts, timer, coarse_history, v0)
@@ -102,8 +103,9 @@ def _estimate(grid: Grid, density: Density, opts, timer: Timer, levels: list, fi
     tried; ``None`` if neither converges or N < 4.
     """
     solved = {g.n: out for g, out in levels if out.converged}
-    newton = opts if isinstance(opts, NewtonOptions) else NewtonOptions(
-        average_density=getattr(opts, "average_density", False), linear_solver=opts.linear_solver)
+    # for Algorithm 1, the same (point-value) discretisation solved by Newton
+    newton = opts if isinstance(opts, NewtonOptions) else NewtonOptions(average_density=False,
+                                                                        linear_solver=opts.linear_solver)
     for m in (grid.n // 2, grid.n // 2 + 1):
         if m < 2 or m >= grid.n:
             continue
