@@ -85,7 +85,7 @@ def extended_gradient(density, points: np.ndarray, step: float) -> np.ndarray:
         # the reflection across a face flips the normal derivative; points on the box (faces included) keep theirs
         in_box = (points >= 0.0) & (points <= 1.0)
         sign = np.where(in_box | (np.mod(np.floor(points), 2.0) == 0.0), 1.0, -1.0)
-    if hasattr(density, "gradient"):
+    if getattr(density, "has_gradient", False):
         return sign * density.gradient(inside)
     out = np.empty(points.shape)
     for k in range(points.shape[-1]):

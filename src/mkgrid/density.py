@@ -1,15 +1,21 @@
-r"""Densities :math:`\rho'` on the unit square or cube.
+r"""Densities :math:`\rho'` on a box (the unit square or cube by default).
 
 A :class:`Density` wraps a vectorised function of the coordinates.  Before a
-solve it is scaled to unit mass (:meth:`Density.normalized`): the computational
-density is :math:`\rho = 1` on :math:`[0,1]^d`, and mass balance (2.2) needs
-:math:`\int \rho' = 1`.  The mass is computed by composite tensor
-Gauss-Legendre quadrature, doubling the number of panels until two successive
-values agree to ``rtol`` (default ``1e-8``).  That last difference is the
-error estimate of the coarser value; the finer one is kept, so the relative
-error is below ``1e-8``.  Panels are graded geometrically towards declared
-``breakpoints`` where the density is not smooth.  A density whose mass is known
-analytically (``known_mass``) skips the quadrature.
+solve it is scaled to mean one over the solve's box (:meth:`Density.normalized`):
+the computational density is :math:`\rho = 1` on the box :math:`\Omega`, and
+mass balance (2.2) needs :math:`\int_\Omega \rho' = |\Omega|`.  The mass is
+computed by composite tensor Gauss-Legendre quadrature, doubling the number of
+panels until two successive values agree to ``rtol`` (default ``1e-8``).  That
+last difference is the error estimate of the coarser value; the finer one is
+kept, so the relative error is below ``1e-8``.  Panels are graded
+geometrically towards declared ``breakpoints`` where the density is not
+smooth.  A density whose mass is known (``known_mass``: analytically, or
+exactly for an interpolant of samples) skips the quadrature.
+
+A density has a ``box``: the box it is defined on (samples, images) or
+``None`` for a formula, defined wherever it is evaluated; :meth:`Density.on_box`
+binds it to the box of a solve.  A density may carry its exact ``gradient``
+(the Newton linearisation uses it instead of finite differences).
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import InputError, MassQuadratureWarning
+from .grid import as_box
 
 __all__ = ["Density", "MassResult", "as_density", "gauss_legendre_mass"]
 
@@ -38,14 +45,17 @@ class MassResult:
     converged: bool
 
 
-def _panel_edges(panels: int, breakpoints: Sequence[float], grading: float = 0.2, layers: int = 10) -> np.ndarray:
-    edges = set(np.linspace(0.0, 1.0, panels + 1).tolist())
-    width = 1.0 / panels
+def _panel_edges(panels: int, breakpoints: Sequence[float], grading: float = 0.2, layers: int = 10,
+                 interval=(0.0, 1.0)) -> np.ndarray:
+    lo, hi = interval
+    edges = set(np.linspace(lo, hi, panels + 1).tolist())
+    width = (hi - lo) / panels
     for b in breakpoints:
-        edges.add(float(b))
+        if lo < b < hi:
+            edges.add(float(b))
         for j in range(1, layers + 1):
             for e in (b - width * grading**j, b + width * grading**j):
-                if 0.0 < e < 1.0:
+                if lo < e < hi:
                     edges.add(e)
     return np.array(sorted(edges))
 
@@ -76,19 +86,20 @@ def _tensor_integral(fn, nodes, weights, check):
 
 
 def gauss_legendre_mass(fn, dim, *, breakpoints=None, rtol=1e-8, order=10, start_panels=None,
-                        max_level=None, check=None) -> MassResult:
-    r"""Mass :math:`\int_{[0,1]^d}\rho'` by composite Gauss-Legendre quadrature.
+                        max_level=None, check=None, box=None) -> MassResult:
+    r"""Mass :math:`\int_{\Omega}\rho'` over the box (default :math:`[0,1]^d`) by composite Gauss-Legendre quadrature.
 
     The panel count doubles until successive values agree to ``rtol``; the
     last difference is reported as the error estimate.
     """
     breakpoints = breakpoints or [()] * dim
+    box = as_box(box, dim)
     panels = start_panels or (8 if dim == 2 else 4)
     max_level = max_level if max_level is not None else (5 if dim == 2 else 3)
     check = check or (lambda vals, mesh: None)
     previous, evaluations = None, 0
     for level in range(max_level + 1):
-        grids = [_nodes(_panel_edges(panels, breakpoints[k]), order) for k in range(dim)]
+        grids = [_nodes(_panel_edges(panels, breakpoints[k], interval=box[k]), order) for k in range(dim)]
         nodes = [g[0] for g in grids]
         weights = [g[1] for g in grids]
         value = _tensor_integral(fn, nodes, weights, check)
@@ -107,7 +118,7 @@ def gauss_legendre_mass(fn, dim, *, breakpoints=None, rtol=1e-8, order=10, start
 
 
 class Density:
-    r"""A positive density :math:`\rho'(x')` on :math:`[0,1]^d`.
+    r"""A positive density :math:`\rho'(x')` on a box.
 
     Parameters
     ----------
@@ -124,12 +135,19 @@ class Density:
     scale : float
         Constant factor applied to ``function`` (set by :meth:`normalized`).
     known_mass : float, optional
-        The exact mass of ``function`` (unscaled), when known analytically.
+        The exact mass of ``function`` (unscaled) over ``box``, when known
+        analytically (or exactly, for an interpolant).
+    box : sequence of (low, high), optional
+        Where the density is defined (samples, images); ``None`` for a
+        formula defined wherever it is evaluated.
+    gradient : callable, optional
+        ``gradient(points)`` for points shaped ``(..., d)``: the exact
+        :math:`\nabla\rho'` of ``function`` (unscaled), shaped ``(..., d)``.
     """
 
     def __init__(self, function: Callable, dim: int, *, name: str | None = None,
                  breakpoints=None, scale: float = 1.0, mass_rtol: float = 1e-8,
-                 known_mass: float | None = None):
+                 known_mass: float | None = None, box=None, gradient: Callable | None = None):
         if not callable(function):
             raise InputError(f"density must be callable, an expression string or an example number, got {function!r}")
         if dim not in (2, 3):
@@ -140,13 +158,56 @@ class Density:
         self.breakpoints = tuple(tuple(b) for b in (breakpoints or [()] * dim))
         self.scale = float(scale)
         self.mass_rtol = mass_rtol
+        self.box = None if box is None else as_box(box, dim, name="density box")
+        if gradient is not None and not callable(gradient):
+            raise InputError(f"gradient must be callable, got {gradient!r}")
+        self._gradient = gradient
+        self._known_mass = None if known_mass is None else float(known_mass)
         self._mass: MassResult | None = None
         if known_mass is not None:
             self._mass = MassResult(float(known_mass) * self.scale, 0.0, 0, True)
         self.raw_mass: MassResult | None = None
 
     def __repr__(self):
-        return f"Density({self.name!r}, dim={self.dim}, scale={self.scale:.6g})"
+        box = "" if self.box is None else f", box={self.box}"
+        return f"Density({self.name!r}, dim={self.dim}, scale={self.scale:.6g}{box})"
+
+    @property
+    def domain(self) -> tuple[tuple[float, float], ...]:
+        """The box the mass is taken over: ``box``, or the unit box for an unbound formula."""
+        return self.box if self.box is not None else as_box(None, self.dim)
+
+    def _copy(self, *, scale=None, box=None, known_mass=None) -> Density:
+        out = Density(self.function, self.dim, name=self.name, breakpoints=self.breakpoints,
+                      scale=self.scale if scale is None else scale, mass_rtol=self.mass_rtol,
+                      box=self.box if box is None else box, gradient=self._gradient, known_mass=known_mass)
+        return out
+
+    def on_box(self, box) -> Density:
+        """This density on ``box``: itself where it is defined there, a bound copy of a formula.
+
+        A density defined on another box (sampled data) cannot be moved: that is an
+        :class:`InputError` naming both boxes.
+        """
+        box = as_box(box, self.dim)
+        if self.box is not None:
+            if not np.allclose(np.array(self.box), np.array(box), rtol=1e-12, atol=1e-12):
+                raise InputError(f"density {self.name!r} is defined on the box {self.box} but the solve's box is "
+                                 f"{box}; pass box={self.box} (or resample the data onto the solve's box)")
+            return self
+        known = self._known_mass if box == self.domain else None
+        return self._copy(box=box, known_mass=known)
+
+    @property
+    def has_gradient(self) -> bool:
+        return self._gradient is not None
+
+    def gradient(self, points: np.ndarray) -> np.ndarray:
+        r""":math:`\nabla\rho'` at points shaped ``(..., d)`` (only for densities built with a ``gradient``)."""
+        if self._gradient is None:
+            raise AttributeError(f"density {self.name!r} has no exact gradient")
+        points = np.asarray(points, dtype=float)
+        return self.scale * np.asarray(self._gradient(points), dtype=float)
 
     def evaluate(self, *coords) -> np.ndarray:
         """Values at coordinate arrays ``x, y[, z]`` (broadcast together).
@@ -196,7 +257,8 @@ class Density:
         raise InputError(
             f"density {self.name!r} is {kind} at {loc}{where}: value {float(values[i])!r} "
             f"({count} bad sample{'s' if count > 1 else ''}); rho' must be finite and > 0 on the whole "
-            f"{'square' if self.dim == 2 else 'cube'}"
+            f"{'square' if self.dim == 2 else 'cube'}" + ("" if self.box is None or self.box == as_box(None, self.dim)
+                                                           else f" {self.box}")
         )
 
     def validate_on(self, points: np.ndarray, where: str = "") -> np.ndarray:
@@ -205,17 +267,20 @@ class Density:
         self.check_values(vals, points, where)
         return vals
 
-    def validate_lattice(self, cells: int, where: str = " (a sample point)", chunk: int = 2_000_000) -> None:
-        """Check the density on the lattice of ``2 * cells`` intervals per axis, in slabs of about ``chunk`` points.
+    def validate_lattice(self, cells, where: str = " (a sample point)", chunk: int = 2_000_000) -> None:
+        """Check the density on the lattice of ``2 * cells`` intervals per axis of its box, in slabs of about
+        ``chunk`` points.
 
-        For a grid of ``cells`` cells per side this samples every vertex, cell
-        centre and edge and face midpoint: a sample finer than the grid.
+        For a grid of ``cells`` cells per axis (an int or one per axis) this
+        samples every vertex, cell centre and edge and face midpoint: a sample
+        finer than the grid.
         """
-        x = np.linspace(0.0, 1.0, 2 * cells + 1)
-        rest = x.size ** (self.dim - 1)
+        cells = [int(cells)] * self.dim if np.ndim(cells) == 0 else [int(c) for c in cells]
+        axes = [np.linspace(lo, hi, 2 * c + 1) for (lo, hi), c in zip(self.domain, cells)]
+        rest = int(np.prod([a.size for a in axes[1:]]))
         step = max(1, chunk // rest)
-        for s in range(0, x.size, step):
-            mesh = np.meshgrid(x[s:s + step], *([x] * (self.dim - 1)), indexing="ij")
+        for s in range(0, axes[0].size, step):
+            mesh = np.meshgrid(axes[0][s:s + step], *axes[1:], indexing="ij")
             self.check_values(self.evaluate(*mesh), mesh, where)
 
     def mass(self) -> MassResult:
@@ -225,7 +290,7 @@ class Density:
                 self.check_values(vals, mesh, " (a quadrature node)")
 
             r = gauss_legendre_mass(lambda *c: self.evaluate(*c), self.dim, breakpoints=list(self.breakpoints),
-                                    rtol=self.mass_rtol, check=check)
+                                    rtol=self.mass_rtol, check=check, box=self.domain)
             if not r.converged:
                 warnings.warn(
                     f"the mass of density {self.name!r} reached relative accuracy {r.relative_error_estimate:.1e} "
@@ -236,17 +301,25 @@ class Density:
         return self._mass
 
     def normalized(self) -> Density:
-        """A copy scaled to unit mass (the scale factor is its ``scale``)."""
+        """A copy scaled to mean one over its box (unit mass on the unit box; the factor is its ``scale``)."""
         m = self.mass()
-        out = Density(self.function, self.dim, name=self.name, breakpoints=self.breakpoints,
-                      scale=self.scale / m.mass, mass_rtol=self.mass_rtol)
-        out._mass = MassResult(1.0, m.relative_error_estimate, m.evaluations, m.converged)
+        volume = float(np.prod([hi - lo for lo, hi in self.domain]))
+        out = self._copy(scale=self.scale * volume / m.mass)
+        out._mass = MassResult(volume, m.relative_error_estimate, m.evaluations, m.converged)
         out.raw_mass = m
         return out
 
 
-def as_density(density, dim: int) -> Density:
-    """Turn an example number, an expression string, a callable or a :class:`Density` into a :class:`Density`."""
+def as_density(density, dim: int, box=None) -> Density:
+    """Turn an example number, an expression string, a callable, an array of samples or a :class:`Density` into a
+    :class:`Density` on ``box`` (default: the density's own box, else the unit box)."""
+    out = _as_density(density, dim)
+    if box is None:
+        return out if out.box is not None else out.on_box(as_box(None, dim))
+    return out.on_box(box)
+
+
+def _as_density(density, dim: int) -> Density:
     from .examples import example
     from .expression import compile_expression
 
@@ -261,6 +334,10 @@ def as_density(density, dim: int) -> Density:
         return ex.density
     if isinstance(density, str):
         return Density(compile_expression(density, dim), dim, name=density)
+    if isinstance(density, np.ndarray):
+        from .sources import from_array
+
+        return from_array(density)
     if callable(density):
         return Density(density, dim)
     raise InputError(

@@ -1,19 +1,31 @@
-"""The computational grid: N cells per side of the unit square or cube.
+"""The computational grid: the one place where geometry lives.
+
+A :class:`Grid` is a box :math:`[a_1,b_1]\\times\\dots\\times[a_d,b_d]`
+(``d`` = 2 or 3) cut into ``cells[k]`` equal cells along axis ``k``, of width
+``spacing[k] = (b_k - a_k) / cells[k]``.  No other module assumes the unit box
+or a single spacing: they ask the grid.
 
 Array conventions (kept everywhere in mkgrid)
 ---------------------------------------------
 * ``indexing="ij"``: axis ``k`` of every vertex array is the ``k``-th
   coordinate.
-* Scalar vertex fields are shaped ``(N+1,)*d``; vector vertex fields
-  (positions, gradients) are shaped ``(N+1,)*d + (d,)``; matrix fields
-  (Hessians, controls) ``(N+1,)*d + (d, d)``.
-* Vertex ``(i_1, ..., i_d)`` sits at ``x = h * (i_1, ..., i_d)``, ``h = 1/N``.
-  Boundary vertices are unknowns too.
+* Scalar vertex fields are shaped ``grid.shape = (N_1+1, ..., N_d+1)``;
+  vector vertex fields (positions, gradients) ``grid.shape + (d,)``; matrix
+  fields (Hessians, controls) ``grid.shape + (d, d)``.
+* Vertex ``(i_1, ..., i_d)`` sits at ``x_k = a_k + i_k h_k`` (physical
+  coordinates).  Boundary vertices are unknowns too.
+
+Assumptions
+-----------
+* A single ``n`` on a box means ``n`` cells along its shortest side and cells as
+  close to square (cubic) as whole numbers allow: ``N_k = round(n L_k / L_min)``.
+* The unit box is the default; a box is given as ``((a_1, b_1), ..., (a_d, b_d))``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from collections.abc import Sequence
 from functools import cached_property
 from itertools import combinations
 
@@ -21,47 +33,156 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["Grid", "reflect_into_box", "refine_cubic"]
+__all__ = ["Grid", "as_box", "reflect_into_box", "refine_cubic", "UNIT"]
+
+#: the unit interval, the default extent of every axis
+UNIT = (0.0, 1.0)
 
 
-@dataclass(frozen=True)
+def as_box(box, dim: int | None = None, *, name: str = "box") -> tuple[tuple[float, float], ...]:
+    """Validate a box ``((a_1, b_1), ..., (a_d, b_d))`` (``None``: the unit box of ``dim``)."""
+    if box is None:
+        if dim is None:
+            raise InputError(f"{name}: give a box or a dimension")
+        return (UNIT,) * dim
+    try:
+        pairs = tuple((float(lo), float(hi)) for lo, hi in box)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be a sequence of (low, high) pairs, one per axis, got {box!r}") from None
+    if len(pairs) not in (2, 3):
+        raise InputError(f"{name} must have 2 or 3 (low, high) pairs, got {len(pairs)}")
+    if dim is not None and len(pairs) != dim:
+        raise InputError(f"{name} has {len(pairs)} axes but dim={dim}")
+    for k, (lo, hi) in enumerate(pairs):
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            raise InputError(f"{name} axis {k} is ({lo!r}, {hi!r}): the bounds must be finite")
+        if not hi > lo:
+            raise InputError(f"{name} axis {k} is ({lo!r}, {hi!r}): the upper bound must exceed the lower")
+    return pairs
+
+
+def _is_int(n) -> bool:
+    return isinstance(n, (int, np.integer)) and not isinstance(n, bool)
+
+
 class Grid:
-    """Uniform vertex grid of ``n`` cells per side on ``[0, 1]**dim``.
+    """Uniform vertex grid on a box, ``cells[k]`` cells along axis ``k``.
 
     Parameters
     ----------
-    n : int
-        Number of cells per side (``n >= 2``).
-    dim : int
-        Space dimension, 2 or 3.
+    n : int or sequence of int
+        Cells per axis (each ``>= 2``).  A single ``n`` means ``n`` cells along
+        the box's shortest side and (as nearly as possible) square cells.
+    dim : int, optional
+        2 or 3; taken from ``n`` or ``box`` when they say, else 2.
+    box : sequence of (low, high), optional
+        The physical box; the unit square or cube by default.
     """
 
-    n: int
-    dim: int = 2
+    def __init__(self, n, dim: int | None = None, box=None):
+        if dim is not None and dim not in (2, 3):
+            raise InputError(f"dim must be 2 or 3, got dim={dim!r}")
+        if _is_int(n):
+            n_seq = None
+        elif isinstance(n, Sequence) and not isinstance(n, str) or isinstance(n, np.ndarray):
+            n_seq = list(n)
+            if not all(_is_int(c) for c in n_seq):
+                raise InputError(f"n must be an integer or one integer per axis, got {n!r}")
+            if len(n_seq) not in (2, 3):
+                raise InputError(f"n must give 2 or 3 cell counts, got {len(n_seq)}")
+            if dim is not None and len(n_seq) != dim:
+                raise InputError(f"n gives {len(n_seq)} cell counts but dim={dim}")
+        else:
+            raise InputError(f"n must be an integer number of cells (or one per axis), got {n!r}")
+        if dim is None:
+            dim = len(n_seq) if n_seq is not None else (len(box) if box is not None and hasattr(box, "__len__")
+                                                         else 2)
+        box = as_box(box, dim)
+        if n_seq is None:
+            if n < 2:
+                raise InputError(f"n must be at least 2 cells per side, got n={n}")
+            lengths = [hi - lo for lo, hi in box]
+            shortest = min(lengths)
+            n_seq = [max(int(n), int(round(int(n) * L / shortest))) for L in lengths]
+        for k, c in enumerate(n_seq):
+            if c < 2:
+                raise InputError(f"n must be at least 2 cells along every axis, got {c} along axis {k}")
+        object.__setattr__(self, "cells", tuple(int(c) for c in n_seq))
+        object.__setattr__(self, "box", box)
 
-    def __post_init__(self):
-        if isinstance(self.n, bool) or not isinstance(self.n, (int, np.integer)):
-            raise InputError(f"n must be an integer number of cells, got {self.n!r}")
-        if self.n < 2:
-            raise InputError(f"n must be at least 2 cells per side, got n={self.n}")
-        if self.dim not in (2, 3):
-            raise InputError(f"dim must be 2 or 3, got dim={self.dim!r}")
-        object.__setattr__(self, "n", int(self.n))
+    def __setattr__(self, name, value):
+        if name in ("cells", "box"):
+            raise AttributeError("Grid is immutable")
+        object.__setattr__(self, name, value)
+
+    def __eq__(self, other):
+        return isinstance(other, Grid) and self.cells == other.cells and self.box == other.box
+
+    def __hash__(self):
+        return hash((self.cells, self.box))
+
+    def __repr__(self):
+        if self.is_unit:
+            return f"Grid({self.cells})"
+        return f"Grid({self.cells}, box={self.box})"
+
+    # -- geometry ----------------------------------------------------------
 
     @property
-    def h(self) -> float:
-        """Grid spacing ``1/N``."""
-        return 1.0 / self.n
+    def dim(self) -> int:
+        return len(self.cells)
+
+    @property
+    def is_unit(self) -> bool:
+        """Whether the box is the unit square or cube."""
+        return all(b == UNIT for b in self.box)
+
+    @property
+    def is_uniform(self) -> bool:
+        """Whether every axis has the same number of cells and the same length (square or cubic cells)."""
+        return len(set(self.cells)) == 1 and len({hi - lo for lo, hi in self.box}) == 1
+
+    @property
+    def lower(self) -> np.ndarray:
+        return np.array([lo for lo, _ in self.box])
+
+    @property
+    def upper(self) -> np.ndarray:
+        return np.array([hi for _, hi in self.box])
+
+    @property
+    def lengths(self) -> np.ndarray:
+        """Side lengths :math:`L_k = b_k - a_k`."""
+        return self.upper - self.lower
+
+    @property
+    def volume(self) -> float:
+        """Volume (area) of the box."""
+        return float(np.prod(self.lengths))
+
+    @property
+    def spacing(self) -> np.ndarray:
+        """Cell widths :math:`h_k = L_k / N_k`, one per axis."""
+        return self.lengths / np.array(self.cells)
+
+    @property
+    def cell_size(self) -> float:
+        """The largest cell width (the ``h`` of error bounds and of "a fraction of a cell")."""
+        return float(np.max(self.spacing))
+
+    @property
+    def cell_volume(self) -> float:
+        return float(np.prod(self.spacing))
 
     @property
     def shape(self) -> tuple[int, ...]:
-        """Shape of a scalar vertex field, ``(N+1,)*d``."""
-        return (self.n + 1,) * self.dim
+        """Shape of a scalar vertex field, ``(N_1+1, ..., N_d+1)``."""
+        return tuple(c + 1 for c in self.cells)
 
     @property
     def size(self) -> int:
-        """Number of vertices ``(N+1)**d``."""
-        return (self.n + 1) ** self.dim
+        """Number of vertices."""
+        return math.prod(self.shape)
 
     @property
     def pairs(self) -> tuple[tuple[int, int], ...]:
@@ -70,27 +191,31 @@ class Grid:
 
     @cached_property
     def coordinates(self) -> tuple[np.ndarray, ...]:
-        """The 1-D vertex coordinates along each axis."""
-        x = np.linspace(0.0, 1.0, self.n + 1)
-        return (x,) * self.dim
+        """The 1-D vertex coordinates along each axis (end points exact)."""
+        out = []
+        for (lo, hi), c in zip(self.box, self.cells):
+            x = lo + (hi - lo) * np.arange(c + 1) / c
+            x[-1] = hi
+            out.append(x)
+        return tuple(out)
 
     @cached_property
     def points(self) -> np.ndarray:
-        """Vertex positions, shaped ``(N+1,)*d + (d,)``."""
+        """Vertex positions, shaped ``grid.shape + (d,)``."""
         return np.stack(np.meshgrid(*self.coordinates, indexing="ij"), axis=-1)
 
     @cached_property
     def cell_centres(self) -> np.ndarray:
-        """Cell-centre positions, shaped ``(N,)*d + (d,)``."""
-        c = (np.arange(self.n) + 0.5) * self.h
-        return np.stack(np.meshgrid(*((c,) * self.dim), indexing="ij"), axis=-1)
+        """Cell-centre positions, shaped ``cells + (d,)``."""
+        c = [0.5 * (x[1:] + x[:-1]) for x in self.coordinates]
+        return np.stack(np.meshgrid(*c, indexing="ij"), axis=-1)
 
     def boundary_normal_mask(self, k: int) -> np.ndarray:
         """Boolean vertex mask of the faces whose normal is axis ``k``."""
-        idx = np.arange(self.n + 1)
-        on = (idx == 0) | (idx == self.n)
+        idx = np.arange(self.cells[k] + 1)
+        on = (idx == 0) | (idx == self.cells[k])
         shape = [1] * self.dim
-        shape[k] = self.n + 1
+        shape[k] = self.cells[k] + 1
         return np.broadcast_to(on.reshape(shape), self.shape)
 
     def quadratic(self) -> np.ndarray:
@@ -98,19 +223,67 @@ class Grid:
         return 0.5 * np.sum(self.points**2, axis=-1)
 
     def trapezoid_weights(self) -> np.ndarray:
-        """Trapezoid-rule weights of the vertices (they sum to one)."""
-        w1 = np.full(self.n + 1, self.h)
-        w1[[0, -1]] *= 0.5
-        w = w1
-        for _ in range(self.dim - 1):
-            w = np.multiply.outer(w, w1)
+        """Trapezoid-rule weights of the vertices, normalised to sum to one (a mean over the box)."""
+        w = None
+        for c in self.cells:
+            w1 = np.full(c + 1, 1.0 / c)
+            w1[[0, -1]] *= 0.5
+            w = w1 if w is None else np.multiply.outer(w, w1)
         return w
 
+    def contains(self, points: np.ndarray, tol: float = 0.0) -> np.ndarray:
+        """Boolean mask of the points (shape ``(..., d)``) in the closed box, ``tol`` relative to each side."""
+        p = np.asarray(points, dtype=float)
+        slack = tol * self.lengths
+        return np.all((p >= self.lower - slack) & (p <= self.upper + slack), axis=-1)
+
+    def with_cells(self, cells) -> Grid:
+        """The same box with other cell counts."""
+        return Grid(tuple(int(c) for c in cells), self.dim, self.box)
+
+    def coarsenable_axes(self, minimum: int = 16) -> tuple[int, ...]:
+        """Axes whose cell count is even and at least ``minimum`` (halving them keeps the vertices nested)."""
+        return tuple(k for k, c in enumerate(self.cells) if c % 2 == 0 and c >= minimum)
+
     def coarsened(self) -> Grid | None:
-        """The grid with half as many cells, or ``None`` if ``n`` is odd or below 16 (coarse-to-fine stops there)."""
-        if self.n % 2 or self.n < 16:
+        """The grid with every axis halved, or ``None`` unless every axis is coarsenable.
+
+        Coarse-to-fine solves stop here: halving only some axes would change
+        the cells' shape from one level to the next.
+        """
+        axes = self.coarsenable_axes()
+        if len(axes) != self.dim:
             return None
-        return Grid(self.n // 2, self.dim)
+        return self.with_cells(tuple(c // 2 for c in self.cells))
+
+    # TRANSITION (removed once every module asks for cells/spacing)
+    @property
+    def n(self) -> int:
+        if len(set(self.cells)) != 1:
+            raise AttributeError("grid.n is defined for equal cell counts only")
+        return self.cells[0]
+
+    @property
+    def h(self) -> float:
+        if not self.is_uniform:
+            raise AttributeError("grid.h is defined for square cells only")
+        return float(self.spacing[0])
+
+    # -- unit coordinates ---------------------------------------------------
+
+    def to_unit(self, points: np.ndarray) -> np.ndarray:
+        """Affine map of physical points onto the unit box (``(x - a) / L``)."""
+        return (np.asarray(points, dtype=float) - self.lower) / self.lengths
+
+    def from_unit(self, points: np.ndarray) -> np.ndarray:
+        """Affine map of unit-box points onto the physical box."""
+        return self.lower + np.asarray(points, dtype=float) * self.lengths
+
+    def reflect(self, points: np.ndarray) -> np.ndarray:
+        """Fold points into the box by even reflection across its faces."""
+        if self.is_unit:
+            return reflect_into_box(points)
+        return self.from_unit(reflect_into_box(self.to_unit(points)))
 
 
 def reflect_into_box(points: np.ndarray) -> np.ndarray:
@@ -119,8 +292,8 @@ def reflect_into_box(points: np.ndarray) -> np.ndarray:
     return np.where(x > 1.0, 2.0 - x, x)
 
 
-def refine_cubic(v: np.ndarray, odd_axes=()) -> np.ndarray:
-    """Interpolate a vertex field from ``n`` to ``2n`` cells per side.
+def refine_cubic(v: np.ndarray, odd_axes=(), axes=None) -> np.ndarray:
+    """Interpolate a vertex field from ``n`` to ``2n`` cells along ``axes`` (default: every axis).
 
     Tensor-product 4-point cubic interpolation at the new midpoints (exact for
     cubics two or more cells away from the boundary; next to it the even
@@ -130,7 +303,7 @@ def refine_cubic(v: np.ndarray, odd_axes=()) -> np.ndarray:
     the initial guess of coarse-to-fine solves.
     """
     out = v
-    for axis in range(v.ndim):
+    for axis in range(v.ndim) if axes is None else axes:
         n = out.shape[axis]
         pad = [(0, 0)] * out.ndim
         pad[axis] = (1, 1)

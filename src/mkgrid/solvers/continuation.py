@@ -46,8 +46,11 @@ class BlendedDensity:
         self.t = float(t)
         self.dim = density.dim
         self.name = f"{density.name} (blend t={t:.3g})"
-        if hasattr(density, "gradient"):
-            self.gradient = lambda points: self.t * density.gradient(points)
+        self.box = getattr(density, "box", None)
+        self.has_gradient = getattr(density, "has_gradient", False)
+
+    def gradient(self, points: np.ndarray) -> np.ndarray:
+        return self.t * self.base.gradient(points)
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
         return (1.0 - self.t) + self.t * self.base(points)
