@@ -9,7 +9,7 @@ from functools import cache
 __all__ = ["available", "require"]
 
 #: optional module -> the extra of ``pip install mkgrid[...]`` that provides it
-EXTRAS = {"numba": "fast"}
+EXTRAS = {"numba": "fast", "skfem": "fem"}
 
 
 @cache

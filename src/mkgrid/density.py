@@ -239,6 +239,29 @@ class Density:
         points = np.asarray(points, dtype=float)
         return self.evaluate(*(points[..., k] for k in range(self.dim)))
 
+    # -- data sources (mkgrid.sources) ------------------------------------
+
+    @staticmethod
+    def from_array(values, *, box=None, floor=None, smooth: float = 0.0, name: str | None = None) -> Density:
+        """A density from samples at the vertices of a uniform grid over ``box`` (:func:`mkgrid.sources.from_array`)."""
+        from .sources import from_array
+
+        return from_array(values, box=box, floor=floor, smooth=smooth, name=name)
+
+    @staticmethod
+    def from_image(path, **options) -> Density:
+        """A 2-D density from a PNG, JPEG or TIFF image (:func:`mkgrid.sources.from_image`)."""
+        from .sources import from_image
+
+        return from_image(path, **options)
+
+    @staticmethod
+    def from_samples(points, values, **options) -> Density:
+        """A density from values at scattered points (:func:`mkgrid.sources.from_samples`)."""
+        from .sources import from_samples
+
+        return from_samples(points, values, **options)
+
     # -- validation and normalisation ------------------------------------
 
     def check_values(self, values: np.ndarray, points: np.ndarray | Sequence[np.ndarray], where: str = "") -> None:

@@ -1,6 +1,6 @@
 """Exceptions and warnings raised by mkgrid."""
 
-__all__ = ["InputError", "MassQuadratureWarning", "ConvergenceWarning", "UnderResolvedWarning"]
+__all__ = ["InputError", "MassQuadratureWarning", "ConvergenceWarning", "UnderResolvedWarning", "PoorQualityWarning"]
 
 
 class InputError(ValueError):
@@ -17,3 +17,7 @@ class ConvergenceWarning(UserWarning):
 
 class UnderResolvedWarning(UserWarning):
     """The estimated vertex error is large against the cell size: the density has features the grid does not resolve."""
+
+
+class PoorQualityWarning(UserWarning):
+    """The grid is valid (untangled, inside the box) but has cells of poor shape (an angle below 5 degrees)."""
