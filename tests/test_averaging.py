@@ -26,7 +26,7 @@ def test_gauss_mean_is_exact_for_cubic_densities():
     """Without the limiter (delta0 -> 0) the value is the two-point Gauss mean: exact for cubics, half cells on
     faces."""
     g, V, H = _identity_state(8)
-    h = g.h
+    h = g.spacing[0]
     dens = Density(lambda x, y: 2 + x**3 + x * y**2, 2)
     avg = DualCellAverage(g, dens, delta0=1e-12, face_delta0=1e-12, screen=0.0)
     got = avg(V, H).value
@@ -54,7 +54,7 @@ def test_limiter_takes_the_mean_where_the_density_is_not_resolved():
     g, V, H = _identity_state(8)
     dens = Density(lambda x, y: 1 + 200 * x + 0 * y, 2)
     out = DualCellAverage(g, dens)(V, H)
-    mean_half_cell = 1 + 200 * (g.h / 4)  # the mean of a linear density over [0, h/2]
+    mean_half_cell = 1 + 200 * (g.spacing[0] / 4)  # the mean of a linear density over [0, h/2]
     assert out.value[0, 3] == pytest.approx(mean_half_cell, rel=1e-3)
     assert out.averaged > 0
     # inside the box the mean of a linear density is its value at the vertex

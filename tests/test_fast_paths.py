@@ -55,7 +55,7 @@ def test_compiled_controls_on_a_grid_field():
 
     g = res.grid
     v = res.potential - g.quadratic()
-    diag, cp, cm = second_differences(v, g.h)
+    diag, cp, cm = second_differences(v, g.spacing[0])
     f = 1.0 / res.density(np.clip(res.vertices, 0, 1))
     fast = optimal_controls(diag, cp, cm, f, backend="numba")
     ref = optimal_controls(diag, cp, cm, f, backend="numpy")
@@ -92,9 +92,9 @@ def test_hybrid_drift_apply_equals_assemble_and_keeps_m_matrix_signs(dim):
     A = _controls(rng, g.shape, dim)
     drift = rng.normal(0, 20.0, g.shape + (dim,))
     v = rng.normal(size=g.shape)
-    coef = operator_coefficients(A, g.h, drift, scheme="hybrid")
+    coef = operator_coefficients(A, g.spacing[0], drift, scheme="hybrid")
     K = pattern(g).assemble(coef)
-    assert np.allclose(K @ v.ravel(), apply_operator(A, v, g.h, drift, scheme="hybrid").ravel(), atol=1e-10)
+    assert np.allclose(K @ v.ravel(), apply_operator(A, v, g.spacing[0], drift, scheme="hybrid").ravel(), atol=1e-10)
     Kd = K.toarray()
     off = Kd - np.diag(np.diag(Kd))
     assert off.max() <= 1e-12  # off-diagonals non-positive
@@ -102,12 +102,12 @@ def test_hybrid_drift_apply_equals_assemble_and_keeps_m_matrix_signs(dim):
     # where the central difference is admissible it is used: with a weak drift,
     # hybrid equals the exact central discretisation
     weak = drift * 1e-3
-    c_h = operator_coefficients(A, g.h, weak, scheme="hybrid")
-    c_0 = operator_coefficients(A, g.h)
+    c_h = operator_coefficients(A, g.spacing[0], weak, scheme="hybrid")
+    c_0 = operator_coefficients(A, g.spacing[0])
     diff = c_h - c_0
     for k in range(dim):
-        assert np.allclose(diff[..., 1 + 2 * k], weak[..., k] / (2 * g.h))
-        assert np.allclose(diff[..., 2 + 2 * k], -weak[..., k] / (2 * g.h))
+        assert np.allclose(diff[..., 1 + 2 * k], weak[..., k] / (2 * g.spacing[0]))
+        assert np.allclose(diff[..., 2 + 2 * k], -weak[..., k] / (2 * g.spacing[0]))
     assert np.allclose(diff[..., 0], 0.0)
 
 
@@ -138,7 +138,7 @@ def test_reused_hierarchy_gives_the_same_solves():
     A2 /= np.trace(A2, axis1=-2, axis2=-1)[..., None, None]
     mats = []
     for A in (A1, A2):
-        K = pattern(g).assemble(operator_coefficients(A, g.h))
+        K = pattern(g).assemble(operator_coefficients(A, g.spacing[0]))
         K.data[pattern(g).diagonal] += 1.0
         mats.append(K)
     b = rng.normal(size=g.size)

@@ -203,7 +203,7 @@ def test_newton_result_is_consistent(example1_newton):
     w1 = np.full(r.n + 1, 1 / r.n)  # the trapezoid rule
     w1[[0, -1]] /= 2
     assert abs(np.sum(v * np.outer(w1, w1))) < 1e-14
-    assert np.abs(g.points + _reflected_central_gradient(v, g.h) - r.vertices).max() < 1e-14
+    assert np.abs(g.points + _reflected_central_gradient(v, g.spacing[0]) - r.vertices).max() < 1e-14
     # -- the unit-mass scaling of Example 1 is the inverse of its closed-form mass
     mass = 0.05 * math.pi * math.erf(math.sqrt(5)) ** 2 + 0.1
     assert r.mass_scale == pytest.approx(1 / mass, rel=1e-9)
@@ -227,7 +227,7 @@ def test_value_is_the_thesis_discrete_hjb_expression():
     for maxiter in (1, 4):
         r = mkgrid.solve(1, n=16, method="thesis", maxiter=maxiter)
         f = 1.0 / r.density(r.vertices)  # rho = 1 on the unit square
-        mu = _thesis_hjb_values_2d(r.potential, r.controls, f, r.grid.h)
+        mu = _thesis_hjb_values_2d(r.potential, r.controls, f, r.grid.spacing[0])
         assert np.abs(mu - r.value).max() < 1e-9 * np.abs(r.value).max()
         # the thesis's residual R = mu; its mean is the reported kappa
         assert r.kappa == pytest.approx(float(np.mean(r.value)), rel=1e-12)

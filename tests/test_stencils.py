@@ -95,7 +95,7 @@ def test_quadratics_exact_in_interior(dim):
     b = rng.normal(size=dim)
     x = g.points
     v = 0.5 * np.einsum("...i,ij,...j->...", x, Q, x) + x @ b + 0.3
-    diag, cp, cm = second_differences(v, g.h)
+    diag, cp, cm = second_differences(v, g.spacing[0])
     inner = (slice(1, -1),) * dim
     for k in range(dim):
         assert np.allclose(diag[inner + (k,)], Q[k, k], atol=1e-9)
@@ -103,7 +103,7 @@ def test_quadratics_exact_in_interior(dim):
         assert np.allclose(cp[inner + (p,)], Q[k, l], atol=1e-9)
         assert np.allclose(cm[inner + (p,)], Q[k, l], atol=1e-9)
     # the interior gradient of a quadratic is exact too
-    assert np.allclose(gradient(v, g.h)[inner], (x @ Q + b)[inner], atol=1e-10)
+    assert np.allclose(gradient(v, g.spacing[0])[inner], (x @ Q + b)[inner], atol=1e-10)
 
 
 @pytest.mark.parametrize("dim", [2, 3])
@@ -164,11 +164,11 @@ def test_second_order_consistency_with_neumann_field(dim, ns):
     for n in ns:
         g = Grid(n, dim)
         v, grad, H = _cos_field(g)
-        diag, cp, cm = second_differences(v, g.h)
+        diag, cp, cm = second_differences(v, g.spacing[0])
         errors["diag"].append(max(np.abs(diag[..., k] - H[..., k, k]).max() for k in range(dim)))
         errors["plus"].append(max(np.abs(cp[..., p] - H[..., k, l]).max() for p, (k, l) in enumerate(g.pairs)))
         errors["minus"].append(max(np.abs(cm[..., p] - H[..., k, l]).max() for p, (k, l) in enumerate(g.pairs)))
-        errors["grad"].append(np.abs(gradient(v, g.h) - grad).max())
+        errors["grad"].append(np.abs(gradient(v, g.spacing[0]) - grad).max())
     hs = 1.0 / np.array(ns)
     for name, e in errors.items():
         slope = np.polyfit(np.log(hs), np.log(e), 1)[0]
@@ -180,7 +180,7 @@ def test_gradient_zero_normal_component_on_faces(dim):
     rng = np.random.default_rng(4)
     g = Grid(5, dim)
     v = rng.normal(size=g.shape)
-    G = gradient(v, g.h)
+    G = gradient(v, g.spacing[0])
     for k in range(dim):
         sl0 = [slice(None)] * dim
         sl0[k] = 0
@@ -213,10 +213,10 @@ def test_apply_assemble_and_dense_reference_agree(dim, n, with_drift):
     A = random_controls(rng, g.shape, dim)
     drift = rng.normal(size=g.shape + (dim,)) if with_drift else None
     v = rng.normal(size=g.shape)
-    coef = operator_coefficients(A, g.h, drift)
+    coef = operator_coefficients(A, g.spacing[0], drift)
     K = pattern(g).assemble(coef)
     Kv = K @ v.ravel()
-    assert np.allclose(Kv, apply_operator(A, v, g.h, drift).ravel(), rtol=1e-12, atol=1e-9)
+    assert np.allclose(Kv, apply_operator(A, v, g.spacing[0], drift).ravel(), rtol=1e-12, atol=1e-9)
     assert np.allclose(K.toarray(), dense_reference(coef, n, dim), atol=1e-10)
 
 
@@ -227,14 +227,14 @@ def test_operator_matches_definition(dim, n):
     g = Grid(n, dim)
     A = random_controls(rng, g.shape, dim)
     v = rng.normal(size=g.shape)
-    diag, cp, cm = reference_differences(v, g.h)
+    diag, cp, cm = reference_differences(v, g.spacing[0])
     expected = np.zeros(g.shape)
     for k in range(dim):
         expected -= A[..., k, k] * diag[..., k]
     for p, (k, l) in enumerate(g.pairs):
         a = A[..., k, l]
         expected -= 2 * a * np.where(a >= 0, cp[..., p], cm[..., p])
-    assert np.allclose(apply_operator(A, v, g.h), expected, rtol=1e-11, atol=1e-8)
+    assert np.allclose(apply_operator(A, v, g.spacing[0]), expected, rtol=1e-11, atol=1e-8)
     # drift term: upwind c . grad v
     c = rng.normal(size=g.shape + (dim,))
     up = np.zeros(g.shape)
@@ -247,7 +247,8 @@ def test_operator_matches_definition(dim, n):
                 up[idx] += ck * (v[idx] - ghost(v, x - e)) * n
             else:
                 up[idx] += ck * (ghost(v, x + e) - v[idx]) * n
-    assert np.allclose(apply_operator(A, v, g.h, c) - apply_operator(A, v, g.h), up, rtol=1e-11, atol=1e-8)
+    h = g.spacing[0]
+    assert np.allclose(apply_operator(A, v, h, c) - apply_operator(A, v, h), up, rtol=1e-11, atol=1e-8)
 
 
 @pytest.mark.parametrize("dim,n", [(2, 6), (3, 4)])
@@ -258,7 +259,7 @@ def test_m_matrix_for_diagonally_dominant_controls(dim, n, with_drift):
     A = random_controls(rng, g.shape, dim, dominant=np.ones(g.shape, dtype=bool))
     assert not monotone_violations(A).any()
     drift = rng.normal(size=g.shape + (dim,)) * 3 if with_drift else None
-    K = pattern(g).assemble(operator_coefficients(A, g.h, drift)).toarray()
+    K = pattern(g).assemble(operator_coefficients(A, g.spacing[0], drift)).toarray()
     scale = n**2
     diagK = np.diag(K)
     off = K - np.diag(diagK)
@@ -282,8 +283,8 @@ def test_monotone_violations_flags_exactly_the_non_monotone_rows(dim):
     flags = monotone_violations(A)
     assert flags.any() and not flags[dominant].any()
     # ground truth: a row of L_A is monotone iff all its off-diagonal entries are <= 0
-    K = pattern(g).assemble(operator_coefficients(A, g.h)).toarray()
-    positive = (K - np.diag(np.diag(K)) > 1e-9 * g.n**2).any(axis=1)
+    K = pattern(g).assemble(operator_coefficients(A, g.spacing[0])).toarray()
+    positive = (K - np.diag(np.diag(K)) > 1e-9 * g.cells[0]**2).any(axis=1)
     assert np.array_equal(flags.ravel(), positive)
     # hand cases in 2-D: [[1, 1], [1, 1]]/2 sits exactly on the bound, [[.2, .3], [.3, .8]] (PSD) violates it
     if dim == 2:

@@ -45,7 +45,7 @@ def run(number=1, n=8, reading=None, **options):
     problem = Problem(grid, ex.density.normalized())
     opts = ThesisOptions(**options)
     watch = Watch()
-    out = thesis_algorithm(problem, opts, np.zeros(grid.shape), make_linear_solver("direct", n, ex.dim),
+    out = thesis_algorithm(problem, opts, np.zeros(grid.shape), make_linear_solver("direct", grid),
                            reading=reading, observer=watch)
     return out, watch, opts
 

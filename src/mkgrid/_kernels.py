@@ -295,17 +295,23 @@ def optimal_controls_3d(diag, cp, cm, f, sign_tol, combos, faces):
 
 
 @njit(cache=True)
-def build_pattern(N, d, offs):
+def build_pattern(cells, offs):
     """One-pass CSR pattern of the reflected stencil (same output as the NumPy builder).
 
-    Returns ``indptr, indices, gather, extra_slot, extra_src, diagonal``; see
+    ``cells`` holds the number of cells along each axis.  Returns ``indptr,
+    indices, gather, extra_slot, extra_src, diagonal``; see
     :class:`mkgrid.stencils.StencilPattern`.
     """
+    d = cells.shape[0]
     n_off = offs.shape[0]
-    nv = (N + 1) ** d
-    strides = np.empty(d, dtype=np.int64)
+    nv = 1
     for k in range(d):
-        strides[k] = (N + 1) ** (d - 1 - k)
+        nv *= cells[k] + 1
+    strides = np.empty(d, dtype=np.int64)
+    stride = 1
+    for k in range(d - 1, -1, -1):
+        strides[k] = stride
+        stride *= cells[k] + 1
     indptr = np.zeros(nv + 1, dtype=np.int64)
     indices = np.empty(nv * n_off, dtype=np.int64)
     gather = np.empty(nv * n_off, dtype=np.int64)
@@ -328,8 +334,8 @@ def build_pattern(N, d, offs):
                 t = coord[k] + offs[j, k]
                 if t < 0:
                     t = -t
-                elif t > N:
-                    t = 2 * N - t
+                elif t > cells[k]:
+                    t = 2 * cells[k] - t
                 c += t * strides[k]
             cols[j] = c
             order[j] = j
@@ -414,4 +420,4 @@ def warm_up() -> None:
     z3, z2, f = np.zeros((1, 3)), np.zeros((1, 2)), np.ones(1)
     optimal_controls_3d(z3, z3, z3, f, 1e-12, combos, faces)
     optimal_controls_2d(z2, np.zeros((1, 1)), np.zeros((1, 1)), f, 1e-12)
-    build_pattern(2, 2, np.array(offsets_2d, dtype=np.int64))
+    build_pattern(np.array([2, 3], dtype=np.int64), np.array(offsets_2d, dtype=np.int64))

@@ -21,7 +21,7 @@ met.  (Measured: ``1 + 200 x`` at N = 32 gave κ = 0.44 and 992 of 1024 cells
 tangled with the point value; κ = -8·10⁻⁴ and no tangle with the mean.)
 
 Here :math:`\bar\rho_i` is the mean of ρ′ over the parallelepiped
-:math:`x'_i + h\,\bar H_i\,\xi`, :math:`\xi \in [-\tfrac12,\tfrac12]^d`
+:math:`x'_i + \bar H_i\,\mathrm{diag}(h_k)\,\xi`, :math:`\xi \in [-\tfrac12,\tfrac12]^d`
 (:math:`[0,\tfrac12]` or :math:`[-\tfrac12, 0]` along the normal of a face:
 the dual cell of a boundary vertex is cut in half there), by the tensor
 two-point Gauss rule, exact for cubic densities.  :math:`\bar H` is the
@@ -38,7 +38,7 @@ Derivatives for the Newton step
 -------------------------------
 With :math:`q = x' + h\bar H\xi`,
 :math:`\partial\bar\rho/\partial x' = \overline{\nabla\rho'}` and
-:math:`\partial\bar\rho/\partial \bar H_{kl} = h\,\overline{\partial_k\rho'\,\xi_l}`
+:math:`\partial\bar\rho/\partial \bar H_{kl} = h_l\,\overline{\partial_k\rho'\,\xi_l}`
 (bars: the same Gauss means).  Gradients of ρ′ are central differences of the
 reflected density with a quarter-cell step (a density's own ``gradient`` method
 is used where it has one).
@@ -61,37 +61,52 @@ _T = 0.5 / np.sqrt(3.0)  # two-point Gauss nodes on [-1/2, 1/2]
 FACE_STEEPNESS = 0.05
 
 
-def _all_inside(points: np.ndarray) -> bool:
-    """Whether every point lies in the closed unit box (then no reflection work is needed)."""
-    return bool(points.size) and points.min() >= 0.0 and points.max() <= 1.0
+def _bounds(density) -> tuple[np.ndarray, np.ndarray]:
+    """The box of ``density`` (its ``box``, else the unit box) as lower and upper corners."""
+    box = getattr(density, "box", None) or ((0.0, 1.0),) * density.dim
+    return np.array([lo for lo, _ in box]), np.array([hi for _, hi in box])
+
+
+def _all_inside(points: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> bool:
+    """Whether every point lies in the closed box (then no reflection work is needed)."""
+    return bool(points.size) and bool(np.all(points.min(axis=tuple(range(points.ndim - 1))) >= lower)) and \
+        bool(np.all(points.max(axis=tuple(range(points.ndim - 1))) <= upper))
+
+
+def _reflect(points: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    return lower + (upper - lower) * reflect_into_box((points - lower) / (upper - lower))
 
 
 def extended_density(density, points: np.ndarray) -> np.ndarray:
-    """ρ′ at ``points`` (shape ``(..., d)``), extended outside the unit box by even reflection."""
-    return density(points if _all_inside(points) else reflect_into_box(points))
+    """ρ′ at ``points`` (shape ``(..., d)``), extended outside the density's box by even reflection."""
+    lower, upper = _bounds(density)
+    return density(points if _all_inside(points, lower, upper) else _reflect(points, lower, upper))
 
 
-def extended_gradient(density, points: np.ndarray, step: float) -> np.ndarray:
+def extended_gradient(density, points: np.ndarray, step) -> np.ndarray:
     """∇ρ′ of the reflected extension: ∇ρ′ at the reflected point, its sign flipped per reflection.
 
     ∇ρ′ is the density's own ``gradient`` where it has one, else central
-    differences with ``step`` inside the box, one-sided within ``step`` of a
-    face (a difference across the face would see the kink of the extension).
+    differences with ``step`` (one per axis, or one number) inside the box,
+    one-sided within ``step`` of a face (a difference across the face would
+    see the kink of the extension).
     """
-    if _all_inside(points):
+    lower, upper = _bounds(density)
+    if _all_inside(points, lower, upper):
         inside, sign = points, 1.0
     else:
-        inside = reflect_into_box(points)
+        inside = _reflect(points, lower, upper)
         # the reflection across a face flips the normal derivative; points on the box (faces included) keep theirs
-        in_box = (points >= 0.0) & (points <= 1.0)
-        sign = np.where(in_box | (np.mod(np.floor(points), 2.0) == 0.0), 1.0, -1.0)
+        in_box = (points >= lower) & (points <= upper)
+        sign = np.where(in_box | (np.mod(np.floor((points - lower) / (upper - lower)), 2.0) == 0.0), 1.0, -1.0)
     if getattr(density, "has_gradient", False):
         return sign * density.gradient(inside)
+    steps = np.broadcast_to(np.asarray(step, dtype=float), (points.shape[-1],))
     out = np.empty(points.shape)
     for k in range(points.shape[-1]):
         up, down = inside.copy(), inside.copy()
-        up[..., k] = np.minimum(inside[..., k] + step, 1.0)
-        down[..., k] = np.maximum(inside[..., k] - step, 0.0)
+        up[..., k] = np.minimum(inside[..., k] + steps[k], upper[k])
+        down[..., k] = np.maximum(inside[..., k] - steps[k], lower[k])
         out[..., k] = (density(up) - density(down)) / (up[..., k] - down[..., k])
     return sign * out
 
@@ -108,11 +123,11 @@ def _limiter(delta: np.ndarray, delta0: float) -> tuple[np.ndarray, np.ndarray]:
     return delta * d4 / den, d4 * (d4 + 5 * e4) / (den * den)
 
 
-def _offsets(H: np.ndarray, xi: list[np.ndarray], h: float) -> np.ndarray:
-    """``h H xi`` for per-axis node values ``xi`` broadcastable against ``H[..., 0, 0]``."""
+def _offsets(H: np.ndarray, xi: list[np.ndarray], h) -> np.ndarray:
+    """``H diag(h) xi`` for per-axis node values ``xi`` broadcastable against ``H[..., 0, 0]`` and widths ``h``."""
     out = 0.0
     for l, x in enumerate(xi):
-        out = out + h * H[..., :, l] * x[..., None]
+        out = out + h[l] * H[..., :, l] * x[..., None]
     return out
 
 
@@ -193,11 +208,12 @@ class DualCellAverage:
         self.delta0 = delta0
         self.face_delta0 = face_delta0
         self.screen = screen
-        n = grid.n
-        gauss = np.tile([-_T, _T], (n + 1, 1))
-        gauss[0] = 0.25 + 0.5 * np.array([-_T, _T])
-        gauss[-1] = -0.25 + 0.5 * np.array([-_T, _T])
-        self._gauss = gauss
+        self._gauss = []
+        for n in grid.cells:
+            gauss = np.tile([-_T, _T], (n + 1, 1))
+            gauss[0] = 0.25 + 0.5 * np.array([-_T, _T])
+            gauss[-1] = -0.25 + 0.5 * np.array([-_T, _T])
+            self._gauss.append(gauss)
 
     def _screened(self, rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Flat indices of the vertices where the Gauss mean is computed, and their delta0."""
@@ -231,7 +247,7 @@ class DualCellAverage:
     def _nodes(self, idx):
         """Per Gauss point, the node coordinates ``xi`` (one array per axis) of the vertices ``idx``."""
         for q in product(range(2), repeat=self.grid.dim):
-            yield [self._gauss[idx[k], q[k]] for k in range(self.grid.dim)]
+            yield [self._gauss[k][idx[k], q[k]] for k in range(self.grid.dim)]
 
     def __call__(self, vertices: np.ndarray, H) -> DualCellDensity:
         r"""The density of every vertex's dual cell at moved vertices ``vertices``.
@@ -240,7 +256,7 @@ class DualCellAverage:
         or the second differences ``(diag, cross_plus, cross_minus)`` it is made
         from; then it is formed only at the vertices that need it.
         """
-        grid, h, d = self.grid, self.grid.h, self.grid.dim
+        grid, h, d = self.grid, self.grid.spacing, self.grid.dim
         rho = extended_density(self.density, vertices)
         screened, delta0 = self._screened(rho)
         empty = np.zeros(0)
@@ -273,7 +289,7 @@ class DualCellAverage:
         the mean's own derivatives (2d evaluations per Gauss point) only where
         its weight exceeds 1e-4.
         """
-        grid, h, d = self.grid, self.grid.h, self.grid.dim
+        grid, h, d = self.grid, self.grid.spacing, self.grid.dim
         grad = extended_gradient(self.density, vertices, h / 4)
         dH = np.zeros((dual.screened.size, d, d))
         if dual.screened.size == 0:
@@ -291,7 +307,7 @@ class DualCellAverage:
             for xi in self._nodes(sub):
                 g = extended_gradient(self.density, V + _offsets(dual.hessians[use], xi, h), h / 4)
                 g_mean = g_mean + g
-                dH_mean = dH_mean + h * g[:, :, None] * np.stack(xi, axis=-1)[:, None, :]
+                dH_mean = dH_mean + g[:, :, None] * (h * np.stack(xi, axis=-1))[:, None, :]
             flat_g[dual.screened[use]] += a_m[use, None] * g_mean / 2**d
             dH[use] = a_m[use, None, None] * dH_mean / 2**d
         return grad, dH

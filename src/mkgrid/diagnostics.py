@@ -1,11 +1,17 @@
 r"""Grid-quality diagnostics of Section 4.1.
 
+All quantities are in physical units: on a box with cell widths
+:math:`h_k`, :math:`h^d` below is the cell volume :math:`\prod_k h_k` and a
+difference along axis :math:`b` is divided by :math:`h_b`; on the unit box
+with :math:`N` cells per side they are the thesis's.  Functions given a bare
+vertex array assume the unit box; pass ``spacing`` (or ``box``) otherwise.
+
 * Global displacement (4.1): :math:`\mathbf d = \sum_{\text{vertices}}
-  \|x' - x\|^2 h^d`, summed over all :math:`(N+1)^d` vertices, reported as
+  \|x' - x\|^2 h^d`, summed over all vertices, reported as
   :math:`\mathbf d^{1/n}`.
 * Numerical Jacobian (4.2)/(4.3): per cell, :math:`\partial x'_a/\partial x_b`
   is the mean over the cell's :math:`2^{d-1}` edges along axis :math:`b` of the
-  edge difference of :math:`x'_a`, divided by :math:`h`, and
+  edge difference of :math:`x'_a`, divided by :math:`h_b`, and
   :math:`\mathbf J_{num}` is the determinant of that :math:`d\times d` matrix.
   In 2-D this is the four-point formula (4.2), equal to the area of the
   deformed quadrilateral over :math:`h^2`.  In 3-D the printed (4.3) repeats
@@ -20,8 +26,8 @@ r"""Grid-quality diagnostics of Section 4.1.
   are the triangles or tetrahedra it is split into, only if every corner is
   positively oriented.  The edge-mean :math:`\mathbf J_{num}` can stay
   positive on a bow-tie cell, so it is not used for this test.
-* Vertices outside the box: any coordinate below 0 or above 1 (by more than
-  ``1e-12``).
+* Vertices outside the box: any coordinate outside the box (by more than
+  ``1e-12`` of its side).
 * Equidistribution error (4.5): :math:`\left(\sum_{\text{cells}}
   |\mathbf J_{num} - \mathbf J'|^2 h^d\right)^{1/n}`, with its :math:`1/n`
   power as printed.
@@ -53,31 +59,41 @@ def _edge_mean(vertices: np.ndarray, b: int) -> np.ndarray:
     return diff
 
 
-def cell_jacobian(vertices: np.ndarray) -> np.ndarray:
+def _spacing(vertices: np.ndarray, spacing) -> np.ndarray:
+    """Cell widths: given, or those of the unit box for the vertex array's shape."""
+    d = vertices.shape[-1]
+    if spacing is None:
+        return 1.0 / (np.array(vertices.shape[:d]) - 1.0)
+    return np.broadcast_to(np.asarray(spacing, dtype=float), (d,))
+
+
+def cell_jacobian(vertices: np.ndarray, spacing=None) -> np.ndarray:
     r"""Numerical Jacobian determinant :math:`\mathbf J_{num}` of every cell, (4.2)/(4.3).
 
     Parameters
     ----------
     vertices : ndarray, shape ``(N+1,)*d + (d,)``
         Deformed vertex positions :math:`x'`.
+    spacing : sequence of float, optional
+        Cell widths of the reference grid (default: the unit box).
 
     Returns
     -------
     ndarray, shape ``(N,)*d``
     """
     d = vertices.shape[-1]
-    n = vertices.shape[0] - 1
-    J = np.stack([_edge_mean(vertices, b) * n for b in range(d)], axis=-1)  # [..., a, b]
+    h = _spacing(vertices, spacing)
+    J = np.stack([_edge_mean(vertices, b) / h[b] for b in range(d)], axis=-1)  # [..., a, b]
     return _det(J)
 
 
-def corner_jacobians(vertices: np.ndarray) -> np.ndarray:
+def corner_jacobians(vertices: np.ndarray, spacing=None) -> np.ndarray:
     r"""Jacobian determinants at the :math:`2^d` corners of every cell.
 
     At corner :math:`c \in \{0,1\}^d` of a cell the edge vectors to the
     :math:`d` neighbouring corners, each oriented along :math:`+x_k`
     (:math:`e_k = (1-2c_k)(x'_{c \oplus e_k} - x'_c)`), form a matrix whose
-    determinant, divided by :math:`h^d`, is positive for a positively
+    determinant, divided by the cell volume, is positive for a positively
     oriented corner (1 for the identity map).
 
     Parameters
@@ -89,7 +105,7 @@ def corner_jacobians(vertices: np.ndarray) -> np.ndarray:
     ndarray, shape ``(2**d,) + (N,)*d``
     """
     d = vertices.shape[-1]
-    n = vertices.shape[0] - 1
+    h = _spacing(vertices, spacing)
     out = []
     for corner in product((0, 1), repeat=d):
         base = tuple(slice(c, vertices.shape[k] - 1 + c) for k, c in enumerate(corner))
@@ -99,14 +115,20 @@ def corner_jacobians(vertices: np.ndarray) -> np.ndarray:
             other = list(corner)
             other[k] = 1 - other[k]
             sl = tuple(slice(c, vertices.shape[j] - 1 + c) for j, c in enumerate(other))
-            edges.append((1 - 2 * corner[k]) * (vertices[sl] - p0) * n)
+            edges.append((1 - 2 * corner[k]) * (vertices[sl] - p0) / h[k])
         out.append(_det(np.stack(edges, axis=-1)))
     return np.stack(out)
 
 
-def outside_vertices(vertices: np.ndarray, tol: float = 1e-12) -> int:
-    """Number of vertices with a coordinate outside ``[0, 1]`` (by more than ``tol``) or not finite."""
-    inside = np.all((vertices >= -tol) & (vertices <= 1.0 + tol), axis=-1)
+def outside_vertices(vertices: np.ndarray, tol: float = 1e-12, box=None) -> int:
+    """Number of vertices with a coordinate outside the box (default ``[0, 1]^d``; by more than ``tol`` of a side)
+    or not finite."""
+    d = vertices.shape[-1]
+    box = box or ((0.0, 1.0),) * d
+    lo = np.array([a for a, _ in box])
+    hi = np.array([b for _, b in box])
+    slack = tol * (hi - lo)
+    inside = np.all((vertices >= lo - slack) & (vertices <= hi + slack), axis=-1)
     return int(np.sum(~inside))
 
 
@@ -120,18 +142,16 @@ def cell_centres(vertices: np.ndarray) -> np.ndarray:
     return acc / 2**d
 
 
-def global_displacement(vertices: np.ndarray, reference: np.ndarray) -> float:
-    r"""Global displacement (4.1), :math:`\sum \|x'-x\|^2 h^d` over all vertices."""
-    d = vertices.shape[-1]
-    h = 1.0 / (vertices.shape[0] - 1)
-    return float(np.sum((vertices - reference) ** 2) * h**d)
+def global_displacement(vertices: np.ndarray, reference: np.ndarray, spacing=None) -> float:
+    r"""Global displacement (4.1), :math:`\sum \|x'-x\|^2 h^d` over all vertices (:math:`h^d` the cell volume)."""
+    return float(np.sum((vertices - reference) ** 2) * np.prod(_spacing(vertices, spacing)))
 
 
-def equidistribution_error(jacobian: np.ndarray, target: np.ndarray) -> float:
-    r"""Equidistribution error (4.5), :math:`(\sum |J_{num}-J'|^2 h^d)^{1/n}`."""
+def equidistribution_error(jacobian: np.ndarray, target: np.ndarray, spacing=None) -> float:
+    r"""Equidistribution error (4.5), :math:`(\sum |J_{num}-J'|^2 h^d)^{1/n}` (:math:`h^d` the cell volume)."""
     d = jacobian.ndim
-    h = 1.0 / jacobian.shape[0]
-    return float((np.sum((jacobian - target) ** 2) * h**d) ** (1.0 / d))
+    h = 1.0 / np.array(jacobian.shape, dtype=float) if spacing is None else np.asarray(spacing, dtype=float)
+    return float((np.sum((jacobian - target) ** 2) * np.prod(np.broadcast_to(h, (d,)))) ** (1.0 / d))
 
 
 @dataclass(frozen=True)
@@ -152,8 +172,9 @@ class Diagnostics:
         return asdict(self)
 
 
-def diagnose(vertices: np.ndarray, reference: np.ndarray, density) -> tuple[Diagnostics, np.ndarray, np.ndarray]:
-    """All diagnostics of a grid for a unit-mass ``density``.
+def diagnose(vertices: np.ndarray, reference: np.ndarray, density,
+             grid=None) -> tuple[Diagnostics, np.ndarray, np.ndarray]:
+    """All diagnostics of a grid for a mean-one ``density`` on ``grid`` (default: the unit box).
 
     Returns
     -------
@@ -164,13 +185,16 @@ def diagnose(vertices: np.ndarray, reference: np.ndarray, density) -> tuple[Diag
         :math:`\\mathbf J'` per cell.
     """
     d = vertices.shape[-1]
-    J = cell_jacobian(vertices)
-    corners = corner_jacobians(vertices).min(axis=0)
-    centres = np.clip(cell_centres(vertices), 0.0, 1.0)
+    spacing = None if grid is None else grid.spacing
+    box = None if grid is None else grid.box
+    lo, hi = (0.0, 1.0) if grid is None else (grid.lower, grid.upper)
+    J = cell_jacobian(vertices, spacing)
+    corners = corner_jacobians(vertices, spacing).min(axis=0)
+    centres = np.clip(cell_centres(vertices), lo, hi)
     target = 1.0 / density(centres)
-    disp = global_displacement(vertices, reference)
+    disp = global_displacement(vertices, reference, spacing)
     diag = Diagnostics(
-        error=equidistribution_error(J, target),
+        error=equidistribution_error(J, target, spacing),
         displacement=disp,
         displacement_root=disp ** (1.0 / d),
         min_jacobian=float(J.min()),
@@ -178,6 +202,6 @@ def diagnose(vertices: np.ndarray, reference: np.ndarray, density) -> tuple[Diag
         max_jacobian_error=float(np.max(np.abs(J - target))),
         tangled_cells=int(np.sum(~(corners > 0))),
         min_corner_jacobian=float(corners.min()),
-        outside_vertices=outside_vertices(vertices),
+        outside_vertices=outside_vertices(vertices, box=box),
     )
     return diag, J, target

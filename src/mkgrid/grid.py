@@ -33,7 +33,7 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["Grid", "as_box", "reflect_into_box", "refine_cubic", "UNIT"]
+__all__ = ["Grid", "as_box", "axis_scales", "reflect_into_box", "refine_cubic", "UNIT"]
 
 #: the unit interval, the default extent of every axis
 UNIT = (0.0, 1.0)
@@ -256,19 +256,6 @@ class Grid:
             return None
         return self.with_cells(tuple(c // 2 for c in self.cells))
 
-    # TRANSITION (removed once every module asks for cells/spacing)
-    @property
-    def n(self) -> int:
-        if len(set(self.cells)) != 1:
-            raise AttributeError("grid.n is defined for equal cell counts only")
-        return self.cells[0]
-
-    @property
-    def h(self) -> float:
-        if not self.is_uniform:
-            raise AttributeError("grid.h is defined for square cells only")
-        return float(self.spacing[0])
-
     # -- unit coordinates ---------------------------------------------------
 
     def to_unit(self, points: np.ndarray) -> np.ndarray:
@@ -284,6 +271,14 @@ class Grid:
         if self.is_unit:
             return reflect_into_box(points)
         return self.from_unit(reflect_into_box(self.to_unit(points)))
+
+
+def axis_scales(spacing) -> np.ndarray:
+    r"""The scales :math:`s_k = h_k/\bar h` of cell widths :math:`h_k` (:math:`\bar h` their geometric mean,
+    so :math:`\prod_k s_k = 1`); all ones for square cells.  The monotone stencils and the optimal controls
+    on unequal cells are those of square cells in the variables scaled by them (``docs/method.md``)."""
+    hs = np.asarray(spacing, dtype=float)
+    return hs / np.exp(np.mean(np.log(hs)))
 
 
 def reflect_into_box(points: np.ndarray) -> np.ndarray:

@@ -11,8 +11,11 @@ and counts its work in ``backend.stats``.  Two backends ship:
 * :class:`MultigridSolver` -- BiCGSTAB preconditioned by one geometric
   V-cycle on the vertex grid (multilinear prolongation, Galerkin coarse
   operators :math:`P^T A P`, symmetric Gauss-Seidel smoothing from PyAMG,
-  sparse LU on the coarsest grid).  It needs :math:`N` divisible by 2 down to a
-  coarse grid and falls back to PyAMG's classical AMG hierarchy otherwise.
+  sparse LU on the coarsest grid).  Each level halves the axes whose cell
+  count is even (and stays at least ``coarsest``) and whose cells are not
+  already twice as wide as the narrowest: semi-coarsening, so that unequal
+  counts and flat cells coarsen towards square cells first.  Without any
+  such axis it falls back to PyAMG's classical AMG hierarchy.
 
 All matrices here are M-matrices (monotone stencils plus a non-negative
 diagonal shift), for which both converge robustly.
@@ -34,7 +37,7 @@ import scipy.sparse.linalg as spla
 from .errors import InputError
 
 __all__ = ["LinearSolver", "LinearSolverError", "DirectSolver", "MultigridSolver", "make_linear_solver",
-           "prolongation"]
+           "prolongation", "coarsening_levels"]
 
 log = logging.getLogger(__name__)
 
@@ -103,14 +106,42 @@ def _prolongation_1d(nc: int) -> sp.csr_matrix:
     return sp.csr_matrix((vals, (rows, cols)), shape=(nf + 1, nc + 1))
 
 
-@lru_cache(maxsize=16)
-def prolongation(nc: int, dim: int) -> sp.csr_matrix:
-    """Multilinear prolongation of vertex fields, ``(nc+1)**d -> (2nc+1)**d`` (``ij`` order)."""
-    P1 = _prolongation_1d(nc)
-    P = P1
-    for _ in range(dim - 1):
-        P = sp.kron(P, P1, format="csr")
+@lru_cache(maxsize=32)
+def prolongation(coarse, dim: int | None = None, axes=None) -> sp.csr_matrix:
+    """Multilinear prolongation of vertex fields from ``coarse`` cells per axis, doubled along ``axes``.
+
+    ``coarse`` is one count (with ``dim``: the same on every axis) or one per
+    axis; ``axes`` (default all) are refined from ``nc`` to ``2 nc`` cells, the
+    others kept (``ij`` order).
+    """
+    cells = (int(coarse),) * dim if np.ndim(coarse) == 0 else tuple(int(c) for c in coarse)
+    axes = tuple(range(len(cells))) if axes is None else tuple(axes)
+    P = None
+    for k, nc in enumerate(cells):
+        P1 = _prolongation_1d(nc) if k in axes else sp.identity(nc + 1, format="csr")
+        P = P1 if P is None else sp.kron(P, P1, format="csr")
     return P
+
+
+def coarsening_levels(cells, spacing, coarsest: int = 4) -> list[tuple[tuple[int, ...], tuple[int, ...]]]:
+    """The semi-coarsening sequence: per level, the coarse cell counts and the axes halved to reach them.
+
+    An axis is halved while its count is even, the half stays at least
+    ``coarsest``, and its cells are less than twice as wide as the narrowest.
+    """
+    cells = [int(c) for c in cells]
+    h = [float(x) for x in spacing]
+    out = []
+    while True:
+        hmin = min(h)
+        axes = tuple(k for k, c in enumerate(cells)
+                     if c % 2 == 0 and c // 2 >= coarsest and h[k] < 2 * hmin * (1 - 1e-12))
+        if not axes:
+            return out
+        for k in axes:
+            cells[k] //= 2
+            h[k] *= 2
+        out.append((tuple(cells), axes))
 
 
 @dataclass
@@ -119,16 +150,21 @@ class MultigridSolver:
 
     Parameters
     ----------
-    n, dim : int
-        The vertex grid (``n`` cells per side) the matrices live on.
+    cells : int or tuple of int
+        Cells per axis of the vertex grid the matrices live on.
+    dim : int
+        2 or 3 (needed with a single ``cells``).
+    spacing : tuple of float, optional
+        Cell widths (default: square cells); they steer the semi-coarsening.
     coarsest : int
-        Coarsen while the number of cells is even and above this.
+        Coarsen an axis while its number of cells is even and half of it at least this.
     maxiter : int
         Most Krylov iterations per solve.
     """
 
-    n: int
-    dim: int
+    cells: object
+    dim: int | None = None
+    spacing: tuple | None = None
     coarsest: int = 4
     maxiter: int = 200
     reuse: bool = True
@@ -143,16 +179,16 @@ class MultigridSolver:
         from pyamg.multilevel import MultilevelSolver
         from pyamg.relaxation.smoothing import change_smoothers
 
-        sizes = [self.n]
-        while sizes[-1] % 2 == 0 and sizes[-1] // 2 >= self.coarsest:
-            sizes.append(sizes[-1] // 2)
-        if len(sizes) < 2:
+        cells = (int(self.cells),) * self.dim if np.ndim(self.cells) == 0 else tuple(self.cells)
+        spacing = self.spacing if self.spacing is not None else (1.0,) * len(cells)
+        sequence = coarsening_levels(cells, spacing, self.coarsest)
+        if not sequence:
             return pyamg.ruge_stuben_solver(sp.csr_matrix(A), max_coarse=500)
         levels = []
         Ak = sp.csr_matrix(A)
-        for nc in sizes[1:]:
+        for coarse, axes in sequence:
             lvl = MultilevelSolver.Level()
-            P = prolongation(nc, self.dim)
+            P = prolongation(coarse, axes=axes)
             lvl.A, lvl.P, lvl.R = Ak, P, P.T.tocsr()
             levels.append(lvl)
             Ak = (lvl.R @ Ak @ P).tocsr()
@@ -246,19 +282,19 @@ def preload() -> None:
     from pyamg.relaxation import smoothing  # noqa: F401
 
 
-def make_linear_solver(name: str, n: int, dim: int) -> LinearSolver:
-    """Backend by name: ``"direct"``, ``"multigrid"`` or ``"auto"``.
+def make_linear_solver(name: str, grid) -> LinearSolver:
+    """Backend by name for the matrices of ``grid``: ``"direct"``, ``"multigrid"`` or ``"auto"``.
 
-    ``"auto"`` takes multigrid where the geometric hierarchy exists (``n``
-    even with ``n/2 >= 4``; measured faster than LU from 80^2 up, see
-    ``BENCHMARKS.md``), otherwise LU in 2-D and multigrid with PyAMG's
-    classical AMG hierarchy in 3-D.
+    ``"auto"`` takes multigrid where a geometric hierarchy exists (some axis
+    with an even count whose half is at least 4; measured faster than LU from
+    80^2 up, see ``BENCHMARKS.md``), otherwise LU in 2-D and multigrid with
+    PyAMG's classical AMG hierarchy in 3-D.
     """
     if name == "auto":
-        geometric = n % 2 == 0 and n // 2 >= 4
-        name = "multigrid" if (geometric or dim == 3) else "direct"
+        geometric = bool(coarsening_levels(grid.cells, grid.spacing))
+        name = "multigrid" if (geometric or grid.dim == 3) else "direct"
     if name == "direct":
         return DirectSolver()
     if name == "multigrid":
-        return MultigridSolver(n, dim)
+        return MultigridSolver(grid.cells, grid.dim, tuple(float(h) for h in grid.spacing))
     raise InputError(f"linear_solver must be one of {', '.join(LINEAR_SOLVERS)}, got {name!r}")

@@ -14,9 +14,12 @@ lower to keep runs small, or higher to try a solve the check would refuse.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import re
 from pathlib import Path
+
+import numpy as np
 
 from .errors import InputError
 
@@ -43,13 +46,19 @@ _PROC_CGROUP = Path("/proc/self/cgroup")
 _MEMINFO = Path("/proc/meminfo")
 
 
-def estimate_memory(n: int, dim: int) -> int:
+def _vertices(n, dim: int) -> int:
+    if np.ndim(n) == 0:
+        return (int(n) + 1) ** dim
+    return math.prod(int(c) + 1 for c in n)
+
+
+def estimate_memory(n, dim: int) -> int:
     """Bytes a solve on ``n`` cells per side in ``dim`` dimensions needs at its peak, slightly over.
 
     Parameters
     ----------
-    n : int
-        Cells per side.
+    n : int or sequence of int
+        Cells per side, or per axis.
     dim : int
         2 or 3.
 
@@ -82,7 +91,7 @@ def estimate_memory(n: int, dim: int) -> int:
     if dim not in _FIT:
         raise InputError(f"dim must be 2 or 3, got dim={dim!r}")
     per_vertex, baseline = _FIT[dim]
-    return baseline + per_vertex * (int(n) + 1) ** dim
+    return baseline + per_vertex * _vertices(n, dim)
 
 
 def _meminfo_available(path: Path = _MEMINFO) -> int | None:
@@ -221,13 +230,13 @@ def format_bytes(count: int) -> str:
     return f"{value:.0f} {unit}" if value >= 10 or unit == "B" else f"{value:.1f} {unit}"
 
 
-def check_memory(n: int, dim: int) -> None:
+def check_memory(n, dim: int) -> None:
     """Refuse a solve that needs more memory than there is.
 
     Parameters
     ----------
-    n : int
-        Cells per side.
+    n : int or sequence of int
+        Cells per side, or per axis.
     dim : int
         2 or 3.
 
@@ -246,5 +255,10 @@ def check_memory(n: int, dim: int) -> None:
         return
     nmax = largest_n(dim, budget)
     hint = f"use n <= {nmax}" if nmax >= 2 else "too little for any grid"
+    if np.ndim(n) != 0 and len(set(int(c) for c in n)) == 1:
+        n = int(n[0])
+    if np.ndim(n) != 0:
+        n = "x".join(str(int(c)) for c in n)
+        hint = f"{hint} cells per side, or as many vertices" if nmax >= 2 else hint
     raise InputError(f"n={n} in {dim}-D needs about {format_bytes(need)} of memory; {format_bytes(budget)} {source}: "
                      f"{hint} (or set {ENV_LIMIT} to override this check)")

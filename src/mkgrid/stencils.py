@@ -29,16 +29,34 @@ policy (3.14)/(3.32) is
 with the 7-point cross stencil (3.11)/(3.18) (:math:`\sigma = +1`, along
 :math:`e_k + e_l`) where :math:`\alpha_{kl} \ge 0` and (3.13)/(3.19)
 (:math:`\sigma=-1`, along :math:`e_k - e_l`) where :math:`\alpha_{kl} < 0`.
-Its coefficients, times :math:`h^2`, are
+On cells of widths :math:`h_k` (one per axis) the differences are
 
-* centre: :math:`2\sum_k \alpha_{kk} - 2\sum_{k<l}|\alpha_{kl}|`,
-* :math:`\pm e_k`: :math:`-\alpha_{kk} + \sum_{l\ne k} |\alpha_{kl}|`,
-* :math:`\pm(e_k + e_l)`: :math:`-\max(\alpha_{kl}, 0)`,
-* :math:`\pm(e_k - e_l)`: :math:`-\max(-\alpha_{kl}, 0)`.
+.. math::
 
-They are monotone exactly when :math:`\alpha_{kk} \ge \sum_{l \ne k}|\alpha_{kl}|`
-(conditions (3.10), (3.12) and (3.24)-(3.31), whose printed coefficient lists
-contain sign typos; see ``docs/method.md``).
+    D_{kk}U = \frac{U_{+e_k} - 2U + U_{-e_k}}{h_k^2},\qquad
+    D^{(+)}_{kl}U = \frac{2U + U_{e_k+e_l} + U_{-e_k-e_l}
+                   - \Sigma_k U - \Sigma_l U}{2h_kh_l},\qquad
+    D^{(-)}_{kl}U = \frac{\Sigma_k U + \Sigma_l U - 2U
+                   - U_{e_k-e_l} - U_{-e_k+e_l}}{2h_kh_l},
+
+with :math:`\Sigma_k U = U_{+e_k} + U_{-e_k}` (the 7-point stencils
+(3.11)/(3.13) with :math:`h^2 \to h_kh_l`; both are exact for quadratics),
+
+and the coefficients of :math:`L_A` are
+
+* centre: :math:`2\sum_k \alpha_{kk}/h_k^2 - 2\sum_{k<l}|\alpha_{kl}|/(h_kh_l)`,
+* :math:`\pm e_k`: :math:`-\alpha_{kk}/h_k^2 + \sum_{l\ne k} |\alpha_{kl}|/(h_kh_l)`,
+* :math:`\pm(e_k + e_l)`: :math:`-\max(\alpha_{kl}, 0)/(h_kh_l)`,
+* :math:`\pm(e_k - e_l)`: :math:`-\max(-\alpha_{kl}, 0)/(h_kh_l)`.
+
+They are monotone exactly when
+:math:`\alpha_{kk}/h_k \ge \sum_{l \ne k}|\alpha_{kl}|/h_l` for every
+:math:`k`, i.e. when the *scaled* control :math:`\hat A = S^{-1}AS^{-1}`,
+:math:`S = \mathrm{diag}(h_k/\bar h)`, is diagonally dominant (square
+cells: conditions (3.10), (3.12) and (3.24)-(3.31), whose printed
+coefficient lists contain sign typos; see ``docs/method.md``).  Any
+reference :math:`\bar h` gives the same condition; mkgrid takes the
+geometric mean, so that :math:`\det S = 1`.
 """
 
 from __future__ import annotations
@@ -50,7 +68,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ._optional import available, require
-from .grid import Grid
+from .grid import Grid, axis_scales
 
 __all__ = [
     "offsets",
@@ -63,6 +81,7 @@ __all__ = [
     "StencilPattern",
     "pattern",
     "monotone_violations",
+    "as_spacing",
 ]
 
 
@@ -104,8 +123,16 @@ def _shifted(vp: np.ndarray, off) -> np.ndarray:
     return vp[idx]
 
 
-def second_differences(v: np.ndarray, h: float):
+def as_spacing(h, dim: int) -> np.ndarray:
+    """Per-axis spacing from a number (square cells) or a sequence (one width per axis)."""
+    hs = np.broadcast_to(np.asarray(h, dtype=float), (dim,))
+    return hs
+
+
+def second_differences(v: np.ndarray, h):
     r"""Second differences of a vertex field with even reflection.
+
+    ``h`` is the grid spacing: one number (square cells) or one per axis.
 
     Returns
     -------
@@ -117,18 +144,19 @@ def second_differences(v: np.ndarray, h: float):
         :math:`e_k-e_l`) for the pairs ``k < l``.
     """
     d = v.ndim
+    hs = as_spacing(h, d)
     vp = reflect_pad(v)
     eye = np.eye(d, dtype=int)
     c = v
     axis_sum = [_shifted(vp, eye[k]) + _shifted(vp, -eye[k]) for k in range(d)]
-    diag = np.stack([(s - 2 * c) for s in axis_sum], axis=-1) / h**2
+    diag = np.stack([(s - 2 * c) / hs[k] ** 2 for k, s in enumerate(axis_sum)], axis=-1)
     plus, minus = [], []
     for k in range(d):
         for l in range(k + 1, d):
             a = _shifted(vp, eye[k] + eye[l]) + _shifted(vp, -eye[k] - eye[l])
             b = _shifted(vp, eye[k] - eye[l]) + _shifted(vp, -eye[k] + eye[l])
-            plus.append((2 * c + a - axis_sum[k] - axis_sum[l]) / (2 * h**2))
-            minus.append((-2 * c - b + axis_sum[k] + axis_sum[l]) / (2 * h**2))
+            plus.append((2 * c + a - axis_sum[k] - axis_sum[l]) / (2 * hs[k] * hs[l]))
+            minus.append((-2 * c - b + axis_sum[k] + axis_sum[l]) / (2 * hs[k] * hs[l]))
     return diag, np.stack(plus, axis=-1), np.stack(minus, axis=-1)
 
 
@@ -145,15 +173,16 @@ def hessian(diag: np.ndarray, cross: np.ndarray) -> np.ndarray:
     return H
 
 
-def gradient(v: np.ndarray, h: float) -> np.ndarray:
-    """Central-difference gradient with even reflection (zero normal part on faces)."""
+def gradient(v: np.ndarray, h) -> np.ndarray:
+    """Central-difference gradient with even reflection (zero normal part on faces); ``h`` one or per axis."""
     d = v.ndim
+    hs = as_spacing(h, d)
     vp = reflect_pad(v)
     eye = np.eye(d, dtype=int)
-    return np.stack([(_shifted(vp, eye[k]) - _shifted(vp, -eye[k])) / (2 * h) for k in range(d)], axis=-1)
+    return np.stack([(_shifted(vp, eye[k]) - _shifted(vp, -eye[k])) / (2 * hs[k]) for k in range(d)], axis=-1)
 
 
-def operator_coefficients(controls: np.ndarray, h: float, drift: np.ndarray | None = None,
+def operator_coefficients(controls: np.ndarray, h, drift: np.ndarray | None = None,
                           scheme: str = "upwind") -> np.ndarray:
     r"""Coefficients of :math:`L_A` (and an optional upwind drift) per stencil offset.
 
@@ -161,8 +190,8 @@ def operator_coefficients(controls: np.ndarray, h: float, drift: np.ndarray | No
     ----------
     controls : ndarray, shape ``grid.shape + (d, d)``
         Symmetric control matrices :math:`A`.
-    h : float
-        Grid spacing.
+    h : float or sequence of float
+        Grid spacing: one number (square cells) or one width per axis.
     drift : ndarray, shape ``grid.shape + (d,)``, optional
         Coefficients :math:`c` of a first-order term :math:`c\cdot\nabla w`,
         discretised upwind (backward where :math:`c_k>0`, forward where
@@ -182,48 +211,52 @@ def operator_coefficients(controls: np.ndarray, h: float, drift: np.ndarray | No
     """
     d = controls.shape[-1]
     P = d * (d - 1) // 2
+    hs = as_spacing(h, d)
     storage = np.zeros((1 + 2 * d + 4 * P,) + controls.shape[:-2])
     coef = np.moveaxis(storage, 0, -1)
-    inv_h2 = 1.0 / h**2
     # contiguous copies of the entries: the (..., d, d) layout is strided
     entry = {(k, l): np.ascontiguousarray(controls[..., k, l]) for k in range(d) for l in range(k, d)}
+    # absum[k] = sum_l |alpha_kl| / (h_k h_l): what the axis neighbours give back to the cross stencils
     absum = [np.zeros(controls.shape[:-2]) for _ in range(d)]
+    centre = np.zeros(controls.shape[:-2])
     p = 0
     for k in range(d):
         for l in range(k + 1, d):
             a = entry[k, l]
-            ap, am = np.maximum(a, 0.0), np.maximum(-a, 0.0)
-            storage[_pair_slot(d, p, 0)] = storage[_pair_slot(d, p, 1)] = -ap * inv_h2
-            storage[_pair_slot(d, p, 2)] = storage[_pair_slot(d, p, 3)] = -am * inv_h2
+            inv = 1.0 / (hs[k] * hs[l])
+            ap, am = np.maximum(a, 0.0) * inv, np.maximum(-a, 0.0) * inv
+            storage[_pair_slot(d, p, 0)] = storage[_pair_slot(d, p, 1)] = -ap
+            storage[_pair_slot(d, p, 2)] = storage[_pair_slot(d, p, 3)] = -am
             mag = ap + am
             absum[k] += mag
             absum[l] += mag
+            centre -= 2 * mag
             p += 1
-    centre = np.zeros(controls.shape[:-2])
     for k in range(d):
-        axis = (absum[k] - entry[k, k]) * inv_h2
+        diag_k = entry[k, k] / hs[k] ** 2
+        axis = absum[k] - diag_k
         storage[_axis_slot(k, +1)] = axis
         storage[_axis_slot(k, -1)] = axis
-        centre += 2 * entry[k, k] - absum[k]
-    storage[0] = centre * inv_h2
+        centre += 2 * diag_k
+    storage[0] = centre
     if drift is not None:
         if scheme not in ("upwind", "hybrid"):
             raise ValueError(f"scheme must be 'upwind' or 'hybrid', got {scheme!r}")
         for k in range(d):
             c = np.ascontiguousarray(drift[..., k])
             plus, minus = storage[_axis_slot(k, +1)], storage[_axis_slot(k, -1)]
-            half = np.abs(c) / (2 * h)
+            half = np.abs(c) / (2 * hs[k])
             if scheme == "hybrid":
                 central = (plus + half <= 0) & (minus + half <= 0)
             else:
                 central = np.zeros(c.shape, dtype=bool)
             storage[0] += np.where(central, 0.0, 2 * half)
-            plus += np.where(central, c / (2 * h), np.minimum(c, 0.0) / h)
-            minus += np.where(central, -c / (2 * h), -np.maximum(c, 0.0) / h)
+            plus += np.where(central, c / (2 * hs[k]), np.minimum(c, 0.0) / hs[k])
+            minus += np.where(central, -c / (2 * hs[k]), -np.maximum(c, 0.0) / hs[k])
     return coef
 
 
-def apply_operator(controls: np.ndarray, v: np.ndarray, h: float, drift: np.ndarray | None = None,
+def apply_operator(controls: np.ndarray, v: np.ndarray, h, drift: np.ndarray | None = None,
                    scheme: str = "upwind") -> np.ndarray:
     """Matrix-free :math:`L_A v` (plus the drift term), reflected at faces."""
     coef = np.moveaxis(operator_coefficients(controls, h, drift, scheme), -1, 0)
@@ -234,13 +267,18 @@ def apply_operator(controls: np.ndarray, v: np.ndarray, h: float, drift: np.ndar
     return out
 
 
-def monotone_violations(controls: np.ndarray, rtol: float = 1e-10) -> np.ndarray:
+def monotone_violations(controls: np.ndarray, rtol: float = 1e-10, h=None) -> np.ndarray:
     r"""Vertices where the selected stencil is not monotone.
 
     A vertex violates (3.10)/(3.12) (2-D) or every one of (3.24)-(3.31) (3-D)
-    exactly when :math:`\alpha_{kk} < \sum_{l\ne k}|\alpha_{kl}|` for some
-    :math:`k` (the sign conditions hold by construction of the stencil choice).
+    exactly when :math:`\alpha_{kk}/h_k < \sum_{l\ne k}|\alpha_{kl}|/h_l` for some
+    :math:`k` (the sign conditions hold by construction of the stencil choice);
+    ``h`` (one width per axis) defaults to square cells.
     """
+    if h is not None:
+        s = axis_scales(as_spacing(h, controls.shape[-1]))
+        if not np.allclose(s, 1.0, rtol=0, atol=1e-15):
+            controls = controls / np.multiply.outer(s, s)
     diag = np.diagonal(controls, axis1=-2, axis2=-1)
     off = np.abs(controls).sum(axis=-1) - np.abs(diag)
     return np.any(diag < off - rtol, axis=-1)
@@ -291,25 +329,27 @@ def pattern(grid: Grid, backend: str = "auto") -> StencilPattern:
         require("numba")
         from ._kernels import build_pattern
 
-        arrays = build_pattern(grid.n, grid.dim, np.array(offsets(grid.dim), dtype=np.int64))
+        arrays = build_pattern(np.array(grid.cells, dtype=np.int64), np.array(offsets(grid.dim), dtype=np.int64))
         for a in arrays:
             a.setflags(write=False)
         return StencilPattern(grid, *arrays)
-    d, N = grid.dim, grid.n
+    d, cells = grid.dim, grid.cells
     offs = offsets(d)
     n_off = len(offs)
     nv = grid.size
-    # reflected 1-D index of i + o for o in (-1, 0, 1); column = sum of strided parts
-    i = np.arange(N + 1)
-    refl = {o: np.abs(N - np.abs(N - (i + o))) for o in (-1, 0, 1)}
-    strides = [(N + 1) ** (d - 1 - k) for k in range(d)]
+    # reflected 1-D index of i + o for o in (-1, 0, 1) along each axis; column = sum of strided parts
+    refl = []
+    for N in cells:
+        i = np.arange(N + 1)
+        refl.append({o: np.abs(N - np.abs(N - (i + o))) for o in (-1, 0, 1)})
+    strides = [int(np.prod([c + 1 for c in cells[k + 1:]])) for k in range(d)]
     cols = np.empty((n_off,) + grid.shape, dtype=np.int64)
     for j, off in enumerate(offs):
         col = 0
         for k in range(d):
             shape = [1] * d
-            shape[k] = N + 1
-            col = col + (refl[int(off[k])] * strides[k]).reshape(shape)
+            shape[k] = cells[k] + 1
+            col = col + (refl[k][int(off[k])] * strides[k]).reshape(shape)
         cols[j] = col
     cols = cols.reshape(n_off, nv).T
     # interior rows share one column order (offsets sorted by linear index);
@@ -317,7 +357,7 @@ def pattern(grid: Grid, backend: str = "auto") -> StencilPattern:
     order = np.empty_like(cols)
     order[:] = np.argsort(offs @ np.array(strides), kind="stable")
     idx = np.indices(grid.shape).reshape(d, -1)
-    on_boundary = np.any((idx == 0) | (idx == N), axis=0)
+    on_boundary = np.any((idx == 0) | (idx == np.array(cells)[:, None]), axis=0)
     order[on_boundary] = np.argsort(cols[on_boundary], axis=1, kind="stable")
     sc = np.take_along_axis(cols, order, axis=1)
     new = np.ones_like(sc, dtype=bool)

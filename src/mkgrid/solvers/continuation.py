@@ -82,7 +82,7 @@ def continuation(grid, density, opts, backend, timer, *, start_step: float = 0.2
         out = policy_iteration(problem, step_opts, guess, backend)
         fevals += out.fevals
         iterations += out.iterations
-        log.info("continuation n=%d t=%.4g: %s after %d iterations", grid.n, t_next, out.status, out.iterations)
+        log.info("continuation cells %s t=%.4g: %s after %d iterations", grid.cells, t_next, out.status, out.iterations)
         if out.converged:
             path.append((t_next, out))
             if t_next == 1.0:

@@ -34,11 +34,12 @@ log = logging.getLogger(__name__)
 def _solve_level(grid: Grid, density: Density, opts, v0: np.ndarray, timer: Timer):
     """Newton from ``v0`` on one grid; where it fails, continuation in the density from the identity."""
     problem = Problem(grid, density, timer, average=opts.average_density)
-    backend = make_linear_solver(opts.linear_solver, grid.n, grid.dim)
+    backend = make_linear_solver(opts.linear_solver, grid)
     out = policy_iteration(problem, opts, v0, backend)
     if out.converged or out.status is Status.MAX_ITERATIONS or not opts.continuation:
         return out, backend
-    log.info("n=%d: %s from the initial guess (%s); continuing in the density", grid.n, out.status, out.message)
+    log.info("cells %s: %s from the initial guess (%s); continuing in the density", grid.cells, out.status,
+             out.message)
     first = f"{out.status} from the initial guess"
     cont, path = continuation(grid, density, opts, backend, timer)
     cont.continuation_steps = len(path)
@@ -52,8 +53,8 @@ def _solve_level(grid: Grid, density: Density, opts, v0: np.ndarray, timer: Time
 ESTIMATE_TOL_FACTOR = 10.0
 
 
-def _estimate_tol(n: int) -> float:
-    return ESTIMATE_TOL_FACTOR * default_tol(n)
+def _estimate_tol(grid: Grid) -> float:
+    return ESTIMATE_TOL_FACTOR * default_tol(max(grid.cells))
 
 
 def _nested_solve(grid: Grid, density: Density, opts, timer: Timer, coarse_history: list, v0=None):
@@ -77,7 +78,7 @@ def _nested_solve(grid: Grid, density: Density, opts, timer: Timer, coarse_histo
     v = np.zeros(grids[0].shape) if v0 is None else v0
     for i, g in enumerate(grids):
         below = len(grids) - 1 - i
-        tol = opts.tol if below == 0 else max(opts.tol, _estimate_tol(g.n) if below == 1 else opts.coarse_tol)
+        tol = opts.tol if below == 0 else max(opts.tol, _estimate_tol(g) if below == 1 else opts.coarse_tol)
         out, backend = _solve_level(g, density, replace(opts, tol=tol), v, timer)
         levels.append((g, out))
         if below:
@@ -91,7 +92,7 @@ def _run(grid: Grid, density: Density, method: str, opts, timer: Timer, coarse_h
     if method == "thesis":
         # Algorithm 1 keeps the thesis's point value of the density
         problem = Problem(grid, density, timer, average=False)
-        backend = make_linear_solver(opts.linear_solver, grid.n, grid.dim)
+        backend = make_linear_solver(opts.linear_solver, grid)
         return thesis_algorithm(problem, opts, np.zeros(grid.shape) if v0 is None else v0, backend), backend, []
     return _nested_solve(grid, density, opts, timer, coarse_history, v0)
 
@@ -99,22 +100,25 @@ def _run(grid: Grid, density: Density, method: str, opts, timer: Timer, coarse_h
 def _estimate(grid: Grid, density: Density, opts, timer: Timer, levels: list, finest: np.ndarray):
     """The error estimate from the level N/2 (:mod:`~mkgrid.solvers.estimate`), solved for it if the solve left none.
 
-    Where that grid's solve fails (a problem too coarse for it), N/2 + 1 is
-    tried; ``None`` if neither converges or N < 4.
+    Every axis is halved (``N_k // 2``); where that grid's solve fails (a
+    problem too coarse for it), ``N_k // 2 + 1`` is tried; ``None`` if neither
+    converges or some axis has fewer than 4 cells.
     """
-    solved = {g.n: out for g, out in levels if out.converged}
+    solved = {g.cells: out for g, out in levels if out.converged}
     # for Algorithm 1, the same (point-value) discretisation solved by Newton
     newton = opts if isinstance(opts, NewtonOptions) else NewtonOptions(average_density=False,
                                                                         linear_solver=opts.linear_solver)
-    for m in (grid.n // 2, grid.n // 2 + 1):
-        if m < 2 or m >= grid.n:
+    for extra in (0, 1):
+        cells = tuple(c // 2 + extra for c in grid.cells)
+        if min(cells) < 2 or any(m >= c for m, c in zip(cells, grid.cells)):
             continue
-        if m not in solved:
-            out, _, _ = _nested_solve(Grid(m, grid.dim), density, replace(newton, tol=_estimate_tol(m)), timer, [])
+        coarse = grid.with_cells(cells)
+        if cells not in solved:
+            out, _, _ = _nested_solve(coarse, density, replace(newton, tol=_estimate_tol(coarse)), timer, [])
             if not out.converged:
                 continue
-            solved[m] = out
-        return estimate_error(finest, solved[m].state.vertices)
+            solved[cells] = out
+        return estimate_error(finest, solved[cells].state.vertices, grid, coarse)
     return None
 
 
@@ -138,24 +142,49 @@ def _peak_memory_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def solve(density=1, *, n: int = 80, dim: int | None = None, method: str = "newton",
+def _dimension(density, n, box) -> int:
+    """The dimension a solve's arguments imply: the box's, ``n``'s, the example's or density's, else 2."""
+    if box is not None and hasattr(box, "__len__"):
+        return len(box)
+    if not isinstance(n, (int, np.integer)) and hasattr(n, "__len__"):
+        return len(n)
+    if isinstance(density, (int, np.integer)) and not isinstance(density, bool):
+        from ..examples import example
+
+        return example(int(density)).dim
+    if isinstance(density, Density):
+        return density.dim
+    if isinstance(density, np.ndarray) and density.ndim in (2, 3):
+        return density.ndim
+    return 2
+
+
+def solve(density=1, *, n=80, dim: int | None = None, box=None, method: str = "newton",
           initial_potential: np.ndarray | None = None, **options) -> GridResult:
     r"""Generate the optimal-transport grid that equidistributes ``density``.
 
     Solves :math:`\det D^2u\;\rho'(\nabla u) = 1` (2.5) with
-    :math:`(\nabla u - x)\cdot n = 0` (2.7) on :math:`[0,1]^d` in its HJB form
-    (2.12), discretised by (3.8)-(3.32).
+    :math:`(\nabla u - x)\cdot n = 0` (2.7) on a box in its HJB form (2.12),
+    discretised by (3.8)-(3.32) with the spacing of each axis (the map is
+    optimal for the physical cost :math:`|x - x'|^2`).
 
     Parameters
     ----------
-    density : int, str, callable or Density
+    density : int, str, callable, ndarray or Density
         A thesis example number (1-6), an expression in ``x, y[, z]`` (see
         :mod:`mkgrid.expression`), a vectorised callable ``rho'(x, y[, z])``,
-        or a :class:`~mkgrid.density.Density`.  It is scaled to unit mass.
-    n : int
-        Cells per side (``n >= 2``).
+        samples at the vertices of a uniform grid over the box
+        (:func:`mkgrid.sources.from_array`), or a
+        :class:`~mkgrid.density.Density`.  It is scaled to mean one over the box.
+    n : int or sequence of int
+        Cells per axis (each ``>= 2``); a single ``n`` means ``n`` cells along
+        the box's shortest side and square cells.
     dim : int, optional
-        2 or 3; defaults to the example's dimension, else 2.
+        2 or 3; defaults to the box's, ``n``'s, the example's or the density's
+        dimension, else 2.
+    box : sequence of (low, high), optional
+        The physical box, e.g. ``((0, 4), (0, 1))``; default the density's own
+        box (sampled data), else the unit square or cube.
     method : str
         ``"newton"`` (default), ``"policy"`` or ``"thesis"``.
     initial_potential : ndarray, shape ``(n+1,)*dim``, optional
@@ -173,35 +202,30 @@ def solve(density=1, *, n: int = 80, dim: int | None = None, method: str = "newt
     GridResult
     """
     if dim is None:
-        if isinstance(density, (int, np.integer)) and not isinstance(density, bool):
-            from ..examples import example
-
-            dim = example(int(density)).dim
-        elif isinstance(density, Density):
-            dim = density.dim
-        else:
-            dim = 2
-    grid = Grid(n, dim)
+        dim = _dimension(density, n, box)
+    if box is None and isinstance(density, Density) and density.box is not None:
+        box = density.box
+    grid = Grid(n, dim, box)
     from ..resources import check_memory  # before anything is allocated (Grid is lazy)
 
-    check_memory(grid.n, grid.dim)
+    check_memory(grid.cells, grid.dim)
     if method == "thesis" and isinstance(density, (int, np.integer)) and not isinstance(density, bool):
         from ..examples import example  # the example's lambda parameters (Tables 4.1-4.6) unless overridden
 
         options = {**example(int(density)).thesis_options, **options}
-    opts = make_options(method, options, grid.n)
+    opts = make_options(method, options, max(grid.cells))
     v0 = None
     if initial_potential is not None:
         u0 = np.asarray(initial_potential, dtype=float)
         if u0.shape != grid.shape:
-            raise InputError(f"initial_potential has shape {u0.shape}, expected {grid.shape} for n={grid.n}, "
-                             f"dim={grid.dim}")
+            raise InputError(f"initial_potential has shape {u0.shape}, expected {grid.shape} for cells "
+                             f"{grid.cells}, dim={grid.dim}")
         if not np.all(np.isfinite(u0)):
             raise InputError("initial_potential contains non-finite values")
         v0 = u0 - grid.quadratic()
-    dens = as_density(density, dim)
+    dens = as_density(density, dim, grid.box)
     # a sample finer than the grid: vertices, cell centres, edge and face midpoints
-    dens.validate_lattice(grid.n)
+    dens.validate_lattice(grid.cells)
     t0 = time.perf_counter()
     # start-up, not solve: import PyAMG and load the compiled kernels before the clock starts
     preload()
@@ -222,19 +246,19 @@ def solve(density=1, *, n: int = 80, dim: int | None = None, method: str = "newt
     estimate = _estimate(grid, unit, opts, timer, levels, st.vertices) if out.converged else None
     wall = time.perf_counter() - t0
     v = st.v - float(np.sum(st.v * grid.trapezoid_weights()))
-    diagnostics, J, target = diagnose(st.vertices, grid.points, unit)
+    diagnostics, J, target = diagnose(st.vertices, grid.points, unit, grid)
     status, message = _usable(out, st, diagnostics)
     if status is not Status.CONVERGED:
         log.warning("%s: %s", status.value, message)
     timings = {"controls": timer.controls, "assembly": timer.assembly, "setup": timer.setup,
                "solve": timer.solve, "normalisation": t_norm, "startup": t_start, "wall_time": wall}
     result = GridResult(
-        n=grid.n, dim=dim, method=method, options=opts, density=unit,
+        grid=grid, method=method, options=opts, density=unit,
         vertices=st.vertices, potential=grid.quadratic() + v, controls=st.field.controls, value=st.value,
         kappa=out.kappa, converged=status is Status.CONVERGED, status=status, message=message,
         iterations=out.iterations, function_evaluations=out.fevals, history=out.history,
         coarse_history=coarse_history, diagnostics=diagnostics, jacobian=J, target_jacobian=target,
-        nonmonotone_points=int(monotone_violations(st.field.controls).sum()),
+        nonmonotone_points=int(monotone_violations(st.field.controls, h=grid.spacing).sum()),
         constrained_points=int(st.field.constrained.sum()),
         mass_scale=unit.scale, mass_error_estimate=unit.mass().relative_error_estimate,
         timings=timings, linear_solver=backend.name, linear_iterations=backend.stats.iterations,
@@ -242,9 +266,9 @@ def solve(density=1, *, n: int = 80, dim: int | None = None, method: str = "newt
         continuation_steps=sum(o.continuation_steps for _, o in levels),
     )
     if result.under_resolved:
-        what = (f"the estimated vertex error {estimate.error:.2g} is {estimate.error * grid.n:.2g} of a cell"
-                if estimate is not None else f"no grid of about n/2 = {grid.n // 2} cells could be solved for an "
-                                             f"error estimate")
+        what = (f"the estimated vertex error {estimate.error:.2g} is {estimate.error / grid.cell_size:.2g} of a cell"
+                if estimate is not None else f"no grid of about half the cells {tuple(c // 2 for c in grid.cells)} "
+                                             f"could be solved for an error estimate")
         warnings.warn(f"the grid does not resolve the density: {what}; use a larger n or smooth the density",
                       UnderResolvedWarning, stacklevel=2)
     return result

@@ -34,23 +34,33 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..grid import Grid
+
 __all__ = ["ErrorEstimate", "estimate_error"]
 
 
 @dataclass(frozen=True)
 class ErrorEstimate:
-    """Estimated maximum vertex error and the coarse grid it came from."""
+    """Estimated maximum vertex error (physical units) and the cells per axis of the coarse grid it came from."""
 
     error: float
-    coarse_n: int
+    coarse_cells: tuple
+
+    @property
+    def coarse_n(self) -> int:
+        """Cells along the coarse grid's most coarsely resolved axis."""
+        return min(self.coarse_cells)
 
     def as_dict(self) -> dict:
-        return {"estimated_error": self.error, "estimate_coarse_n": self.coarse_n}
+        return {"estimated_error": self.error, "estimate_coarse_n": self.coarse_n,
+                "estimate_coarse_cells": list(self.coarse_cells)}
 
 
-def _reference(n: int, d: int) -> np.ndarray:
-    x = np.linspace(0.0, 1.0, n + 1)
-    return np.stack(np.meshgrid(*([x] * d), indexing="ij"), axis=-1)
+def _grid(shape_or_grid, d: int) -> Grid:
+    """A grid given, or the unit-box grid of a vertex array's shape."""
+    if isinstance(shape_or_grid, Grid):
+        return shape_or_grid
+    return Grid(tuple(int(c) - 1 for c in shape_or_grid[:d]), d)
 
 
 def _refine_one_sided(w: np.ndarray) -> np.ndarray:
@@ -69,47 +79,54 @@ def _refine_one_sided(w: np.ndarray) -> np.ndarray:
     return out
 
 
-def interpolate_map(coarse: np.ndarray, n: int) -> np.ndarray:
-    """The coarse grid's vertices, as a map of the reference box, interpolated at the vertices of ``n`` cells.
+def interpolate_map(coarse: np.ndarray, n, coarse_grid: Grid | None = None) -> np.ndarray:
+    """The coarse grid's vertices, as a map of the reference box, interpolated at the vertices of a finer grid.
 
     Parameters
     ----------
-    coarse : ndarray, shape ``(m+1,)*d + (d,)``
-        Moved vertices of a grid with ``m`` cells per side.
-    n : int
-        Cells per side of the target grid.
+    coarse : ndarray, shape ``coarse_grid.shape + (d,)``
+        Moved vertices of the coarse grid.
+    n : int or Grid
+        The target grid (an int: that many cells per side of the unit box).
+    coarse_grid : Grid, optional
+        The coarse grid (default: the unit box with the array's cell counts).
 
     Returns
     -------
-    ndarray, shape ``(n+1,)*d + (d,)``
+    ndarray, shape ``fine.shape + (d,)``
     """
     d = coarse.shape[-1]
-    m = coarse.shape[0] - 1
-    displacement = coarse - _reference(m, d)
-    if n == 2 * m and m >= 3:
+    cg = _grid(coarse.shape if coarse_grid is None else coarse_grid, d)
+    fg = n if isinstance(n, Grid) else Grid(int(n), d, cg.box)
+    displacement = coarse - cg.points
+    if all(f == 2 * c and c >= 3 for f, c in zip(fg.cells, cg.cells)):
         out = [_refine_one_sided(displacement[..., k]) for k in range(d)]
-        return _reference(n, d) + np.stack(out, axis=-1)
+        return fg.points + np.stack(out, axis=-1)
     from scipy.interpolate import RegularGridInterpolator
 
-    axis = np.linspace(0.0, 1.0, m + 1)
-    ref = _reference(n, d)
-    method = "cubic" if m >= 3 else "linear"
-    out = [RegularGridInterpolator((axis,) * d, displacement[..., k], method=method)(ref) for k in range(d)]
-    return ref + np.stack(out, axis=-1)
+    method = "cubic" if min(cg.cells) >= 3 else "linear"
+    ref = np.clip(fg.points, cg.lower, cg.upper)
+    out = [RegularGridInterpolator(cg.coordinates, displacement[..., k], method=method)(ref) for k in range(d)]
+    return fg.points + np.stack(out, axis=-1)
 
 
-def estimate_error(fine: np.ndarray, coarse: np.ndarray) -> ErrorEstimate:
+def estimate_error(fine: np.ndarray, coarse: np.ndarray, fine_grid: Grid | None = None,
+                   coarse_grid: Grid | None = None) -> ErrorEstimate:
     """Richardson estimate of the fine grid's maximum vertex error (module notes).
 
     Parameters
     ----------
     fine, coarse : ndarray
-        Moved vertices on ``n`` and about ``n/2`` cells per side.
+        Moved vertices on ``n`` and about ``n/2`` cells per axis.
+    fine_grid, coarse_grid : Grid, optional
+        Their grids (default: the unit box with the arrays' cell counts).
 
     Returns
     -------
     ErrorEstimate
     """
-    n = fine.shape[0] - 1
-    diff = np.abs(fine - interpolate_map(coarse, n)).max()
-    return ErrorEstimate(float(diff) / 3.0, coarse.shape[0] - 1)
+    d = fine.shape[-1]
+    fg = _grid(fine.shape if fine_grid is None else fine_grid, d)
+    cg = _grid(coarse.shape if coarse_grid is None else coarse_grid, d)
+    diff = np.abs(fine - interpolate_map(coarse, fg, cg)).max()
+    return ErrorEstimate(float(diff) / 3.0, cg.cells)

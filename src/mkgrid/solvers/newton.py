@@ -54,9 +54,9 @@ def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, back
     for it in range(opts.maxiter + 1):
         r = st.value - kappa
         res_max = float(np.max(np.abs(r)))
-        rec = IterationRecord(it, rms(r), res_max, kappa=kappa, grid_n=grid.n, function_evaluations=fevals)
+        rec = IterationRecord(it, rms(r), res_max, kappa=kappa, grid_n=max(grid.cells), function_evaluations=fevals)
         history.append(rec)
-        log.debug("n=%d it=%d |mu-kappa|max=%.3e kappa=%.3e", grid.n, it, res_max, kappa)
+        log.debug("cells %s it=%d |mu-kappa|max=%.3e kappa=%.3e", grid.cells, it, res_max, kappa)
 
         def outcome(status, message, st=st, kappa=kappa, it=it, fevals=fevals):
             return Outcome(st, kappa, status is Status.CONVERGED, status, message, it, fevals, history)
@@ -103,7 +103,7 @@ def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, back
             if nonmonotone < NONMONOTONE_STEPS and best[0] <= NONMONOTONE_GROWTH * phi0:
                 nonmonotone += 1
                 phi, trial, step = best
-                log.info("n=%d it=%d: no decrease, non-monotone step %.3g (residual x%.3f)", grid.n, it, step,
+                log.info("cells %s it=%d: no decrease, non-monotone step %.3g (residual x%.3f)", grid.cells, it, step,
                          phi / phi0)
             else:
                 return outcome(Status.LINE_SEARCH_FAILED,

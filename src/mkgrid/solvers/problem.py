@@ -63,13 +63,13 @@ class Problem:
         self.density = density
         self.pattern = pattern(grid)
         self.timer = timer or Timer()
-        self.pin = int(np.ravel_multi_index((grid.n // 2,) * grid.dim, grid.shape))
+        self.pin = int(np.ravel_multi_index(tuple(c // 2 for c in grid.cells), grid.shape))
         self.averager = DualCellAverage(grid, density) if average else None
 
     def evaluate(self, v: np.ndarray) -> State:
         r"""The discrete HJB value :math:`\mu` and the optimal controls at potential ``v``."""
         t = time.perf_counter()
-        h = self.grid.h
+        h = self.grid.spacing
         if not np.all(np.isfinite(v)):
             raise NonFiniteIterate("the potential has non-finite values")
         vertices = self.grid.points + gradient(v, h)
@@ -82,7 +82,7 @@ class Problem:
             rho = extended_density(self.density, vertices)
         if not np.all(np.isfinite(rho) & (rho > 0)):
             self.density.check_values(rho, vertices, " (near a moved vertex)")
-        field = optimal_controls(diag, cp, cm, 1.0 / rho)
+        field = optimal_controls(diag, cp, cm, 1.0 / rho, spacing=h)
         self.timer.controls += time.perf_counter() - t
         return State(v, vertices, field, rho, dual)
 
@@ -105,15 +105,14 @@ class Problem:
         else:
             # a quarter-cell central difference: accurate for smooth densities
             # and bounded by ~jump/h where the density jumps (Example 6)
-            grad = extended_gradient(self.density, state.vertices, grid.h / 4)
+            grad = extended_gradient(self.density, state.vertices, grid.spacing / 4)
             C = None
         beta = weight[..., None] * grad
         for k in range(grid.dim):
             beta[..., k] = np.where(grid.boundary_normal_mask(k), 0.0, beta[..., k])
         return -beta, C
 
-    @staticmethod
-    def _monotone_sum(A: np.ndarray, C) -> np.ndarray:
+    def _monotone_sum(self, A: np.ndarray, C) -> np.ndarray:
         """``A + t C`` with the largest ``t`` in (1, 1/2, 1/4, 0) that keeps the stencil monotone at each vertex.
 
         ``C`` is ``None`` or ``(rows, values)``: flat vertex indices and the correction there.
@@ -128,7 +127,8 @@ class Problem:
         flat = out.reshape(-1, d, d)
         for t in (1.0, 0.5, 0.25):
             trial = a + t * c
-            ok = todo & ~monotone_violations(trial) & np.all(np.diagonal(trial, axis1=-2, axis2=-1) > 0, axis=-1)
+            positive = np.all(np.diagonal(trial, axis1=-2, axis2=-1) > 0, axis=-1)
+            ok = todo & ~monotone_violations(trial, h=self.grid.spacing) & positive
             flat[where[ok]] = trial[ok]
             todo &= ~ok
         return out
@@ -140,7 +140,7 @@ class Problem:
         if drift:
             c, C = self._linearisation(state)
             controls = self._monotone_sum(controls, C)
-        coef = operator_coefficients(controls, self.grid.h, c, scheme="hybrid")
+        coef = operator_coefficients(controls, self.grid.spacing, c, scheme="hybrid")
         K = self.pattern.assemble(coef)
         if shift:
             K.data[self.pattern.diagonal] += shift

@@ -43,9 +43,11 @@ class GridResult:
 
     Attributes
     ----------
-    vertices : ndarray, shape ``(N+1,)*d + (d,)``
-        The new grid :math:`x' = \\nabla_h u`.
-    potential : ndarray, shape ``(N+1,)*d``
+    grid : Grid
+        The computational grid: box and cells per axis.
+    vertices : ndarray, shape ``grid.shape + (d,)``
+        The new grid :math:`x' = \\nabla_h u`, in physical coordinates.
+    potential : ndarray, shape ``grid.shape``
         :math:`u = \\tfrac12|x|^2 + v`, with :math:`\\int v = 0`.
     controls : ndarray, shape ``(N+1,)*d + (d, d)``
         The optimal control matrices :math:`A` at the last iterate.
@@ -67,8 +69,7 @@ class GridResult:
         (0 where Newton's method converged from its initial guess).
     """
 
-    n: int
-    dim: int
+    grid: Grid
     method: str
     options: object
     density: Density
@@ -104,19 +105,32 @@ class GridResult:
         return None if self.estimate is None else self.estimate.error
 
     @property
-    def under_resolved(self) -> bool:
-        """Whether the estimated vertex error exceeds :data:`UNDER_RESOLVED` times the cell size ``1/n``.
+    def n(self) -> int:
+        """Cells along the most coarsely resolved axis (the ``n`` of a square grid)."""
+        return min(self.grid.cells)
 
-        Also true for a solved system (``n >= 4``) without an estimate: no grid of about ``n/2`` cells could
-        be solved for it, so the density is not resolved there.
+    @property
+    def cells(self) -> tuple[int, ...]:
+        return self.grid.cells
+
+    @property
+    def dim(self) -> int:
+        return self.grid.dim
+
+    @property
+    def box(self) -> tuple:
+        return self.grid.box
+
+    @property
+    def under_resolved(self) -> bool:
+        """Whether the estimated vertex error exceeds :data:`UNDER_RESOLVED` times the cell size (the widest ``h``).
+
+        Also true for a solved system (every axis ``>= 4`` cells) without an estimate: no grid of about half
+        the cells could be solved for it, so the density is not resolved there.
         """
         if self.estimate is None:
             return self.n >= 4 and Status(self.status) in (Status.CONVERGED, Status.TANGLED, Status.LEFT_BOX)
-        return self.estimate.error > UNDER_RESOLVED / self.n
-
-    @property
-    def grid(self) -> Grid:
-        return Grid(self.n, self.dim)
+        return self.estimate.error > UNDER_RESOLVED * self.grid.cell_size
 
     @property
     def exit_code(self) -> int:
@@ -135,7 +149,9 @@ class GridResult:
         """The JSON-serialisable summary written to ``report.json``."""
         d = self.diagnostics
         return {
-            "n": self.n, "dim": self.dim, "method": self.method, "density": self.density.name,
+            "n": self.n, "cells": list(self.cells), "box": [list(b) for b in self.box],
+            "spacing": [float(h) for h in self.grid.spacing], "dim": self.dim, "method": self.method,
+            "density": self.density.name,
             "converged": bool(self.converged), "status": str(self.status), "exit_code": self.exit_code,
             "message": self.message,
             "error": d.error, "displacement": d.displacement_root, "displacement_d": d.displacement,
@@ -151,7 +167,7 @@ class GridResult:
             "linear_solver": self.linear_solver, "linear_iterations": self.linear_iterations,
             "peak_memory_mib": self.peak_memory_mib,
             **(self.estimate.as_dict() if self.estimate is not None else
-               {"estimated_error": None, "estimate_coarse_n": None}),
+               {"estimated_error": None, "estimate_coarse_n": None, "estimate_coarse_cells": None}),
             "under_resolved": self.under_resolved, "continuation_steps": self.continuation_steps,
             "options": {f.name: getattr(self.options, f.name) for f in fields(self.options)},
         }

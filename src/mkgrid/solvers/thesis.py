@@ -154,7 +154,7 @@ def thesis_algorithm(problem: Problem, opts: ThesisOptions, v0: np.ndarray, back
         R = st.value  # steps 3-4
         nR = reading.residual(R)
         rec = IterationRecord(m, rms(R), float(np.max(np.abs(R))), lam=lam, kappa=float(np.mean(R)),
-                              function_evaluations=fevals, grid_n=grid.n)
+                              function_evaluations=fevals, grid_n=max(grid.cells))
         history.append(rec)
         if observer is not None:
             observer("iterate", m=m, state=st, previous=R_prev, fevals=fevals)
