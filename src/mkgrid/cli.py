@@ -49,7 +49,36 @@ __all__ = ["main", "run", "build_parser"]
 PROG = "mkgrid"
 
 #: options whose value is an expression, which may start with "-" (``--density -x+2``)
-_EXPRESSION_OPTIONS = ("--density",)
+_EXPRESSION_OPTIONS = ("--density", "--of")
+
+#: --mesh cell types
+MESH_CELLS = ("quad", "triangle", "hexahedron", "tetra")
+
+
+def _cells_arg(text: str):
+    """``--n``: one count (``80``) or one per axis (``256,64``)."""
+    parts = [p.strip() for p in text.split(",")]
+    try:
+        values = [int(p) for p in parts]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--n must be N or NX,NY[,NZ] (whole numbers), got {text!r}") from None
+    if len(values) == 1:
+        return values[0]
+    if len(values) not in (2, 3):
+        raise argparse.ArgumentTypeError(f"--n must give 1, 2 or 3 cell counts, got {len(values)} in {text!r}")
+    return tuple(values)
+
+
+def _box_arg(text: str):
+    """``--box X0,X1,Y0,Y1[,Z0,Z1]``."""
+    try:
+        values = [float(p) for p in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--box must be X0,X1,Y0,Y1[,Z0,Z1] (numbers), got {text!r}") from None
+    if len(values) not in (4, 6):
+        raise argparse.ArgumentTypeError(f"--box must give 4 or 6 numbers (low,high per axis), got {len(values)} "
+                                         f"in {text!r}")
+    return tuple(zip(values[0::2], values[1::2]))
 
 _SIGNALS = ("SIGINT", "SIGTERM")
 
@@ -91,8 +120,25 @@ def build_parser() -> argparse.ArgumentParser:
                                    "with no arguments, Example 1 at n=80 into ./mkgrid-out.")
     s.add_argument("--example", type=int, metavar="K", help="thesis example 1-6 (default 1)")
     s.add_argument("--density", metavar="EXPR", help="density rho' as an expression in x, y (, z)")
-    s.add_argument("--dim", type=int, help="2 or 3 (default: the example's dimension, else 2)")
-    s.add_argument("--n", type=int, default=80, metavar="N", help="cells per side (default 80)")
+    s.add_argument("--density-file", type=Path, metavar="FILE", help="density samples: .npy, .npz, .png, .jpg, "
+                   ".tif (images: grey level, top-left pixel at the box's top-left corner)")
+    s.add_argument("--key", metavar="NAME", help="with --density-file or --of: the array of an .npz file")
+    s.add_argument("--floor", type=float, metavar="F", help="with --density-file: the smallest density value")
+    s.add_argument("--smooth", type=float, metavar="S", help="Gaussian smoothing of sampled data, in sample cells")
+    s.add_argument("--monitor", metavar="NAME", help="build the density as a monitor of --of: arc-length, "
+                   "gradient or curvature")
+    s.add_argument("--of", metavar="EXPR|FILE", help="with --monitor: the field f, an expression or a samples file")
+    s.add_argument("--alpha", type=float, metavar="A", help="with --monitor: the weight alpha (default automatic)")
+    s.add_argument("--dim", type=int, help="2 or 3 (default: the example's, the box's or the data's dimension, "
+                   "else 2)")
+    s.add_argument("--n", type=_cells_arg, default=80, metavar="N|NX,NY[,NZ]",
+                   help="cells: N along the box's shortest side (square cells), or one count per axis (default 80)")
+    s.add_argument("--box", type=_box_arg, metavar="X0,X1,Y0,Y1[,Z0,Z1]", help="the physical box (default the unit "
+                   "square or cube, or the data's box)")
+    s.add_argument("--mesh", type=Path, action="append", default=[], metavar="PATH",
+                   help="also write the grid as a mesh file (.vtu, .vtk, .xdmf, .msh); repeatable")
+    s.add_argument("--mesh-cells", choices=MESH_CELLS, metavar="TYPE",
+                   help="cells of --mesh: quad (2-D default), triangle, hexahedron (3-D default) or tetra")
     s.add_argument("--method", default="newton", metavar="NAME", help="newton (default), policy or thesis")
     s.add_argument("--tol", type=float, metavar="X", help="solver tolerance")
     s.add_argument("--maxiter", type=int, metavar="M", help="most iterations")
@@ -135,14 +181,52 @@ def _logging_to_stderr(verbose: bool):
         logger.setLevel(old_level)
 
 
-def _density_of(args) -> tuple[object, str, int]:
-    """The density, its label and the dimension that ``mkgrid solve``'s arguments name."""
+def _field_of(text: str, args):
+    """``--of``: a samples file where the text names an existing file, else an expression."""
+    from .sources import load_array_file
+
+    path = Path(text)
+    if path.suffix and path.is_file():
+        return load_array_file(path, key=args.key)
+    return text
+
+
+def _density_of(args) -> tuple[object, str, int | None]:
+    """The density, its label and the dimension (``None``: from the box or data) that ``mkgrid solve`` names."""
     from .examples import example
 
-    if args.example is not None and args.density is not None:
-        raise InputError("--example and --density cannot be used together: give one density")
+    given = [name for name, value in (("--example", args.example), ("--density", args.density),
+                                      ("--density-file", args.density_file), ("--monitor", args.monitor))
+             if value is not None]
+    if len(given) > 1:
+        raise InputError(f"{' and '.join(given)} cannot be used together: give one density")
+    if args.of is not None and args.monitor is None:
+        raise InputError("--of needs --monitor NAME (arc-length, gradient or curvature)")
+    if args.alpha is not None and args.monitor is None:
+        raise InputError("--alpha needs --monitor NAME")
+    if args.monitor is None:
+        for name, value in (("--floor", args.floor), ("--key", args.key), ("--smooth", args.smooth)):
+            if value is not None and args.density_file is None:
+                raise InputError(f"{name} needs --density-file FILE (or --monitor)")
     if args.density is not None:
-        return args.density, f"density {args.density!r}", args.dim if args.dim is not None else 2
+        return args.density, f"density {args.density!r}", args.dim
+    if args.density_file is not None:
+        from .sources import load_density_file
+
+        options = {k: v for k, v in (("key", args.key), ("floor", args.floor), ("smooth", args.smooth))
+                   if v is not None}
+        dens = load_density_file(args.density_file, box=args.box, **options)
+        return dens, f"density file {str(args.density_file)!r}", args.dim
+    if args.monitor is not None:
+        from .monitors import MONITORS
+
+        if args.monitor not in MONITORS:
+            raise InputError(f"--monitor {args.monitor!r} is not a monitor: choose one of {', '.join(MONITORS)}")
+        if args.of is None:
+            raise InputError(f"--monitor {args.monitor} needs --of EXPR|FILE, the field it monitors")
+        options = {k: v for k, v in (("alpha", args.alpha), ("smooth", args.smooth)) if v is not None}
+        dens = MONITORS[args.monitor](_field_of(args.of, args), box=args.box, dim=args.dim, **options)
+        return dens, f"{args.monitor} monitor of {args.of!r}", args.dim
     ex = example(1 if args.example is None else args.example)
     return ex.number, f"example {ex.number} ({ex.title})", args.dim if args.dim is not None else ex.dim
 
@@ -193,16 +277,43 @@ def _write(result, out: Path, plots: bool) -> list:
         raise InputError(f"cannot write the output files in {str(out)!r}: {e.strerror or e}") from None
 
 
+def _write_meshes(result, paths: list[Path], cells: str | None) -> list[Path]:
+    """``--mesh``: every mesh file, each written whole (:func:`mkgrid.meshes.save_mesh`)."""
+    written = []
+    for path in paths:
+        try:
+            written.append(result.save_mesh(path, cells=cells))
+        except OSError as e:
+            raise InputError(f"cannot write --mesh {str(path)!r}: {e.strerror or e}") from None
+    return written
+
+
+def _check_mesh_paths(paths: list[Path]) -> None:
+    """Refuse unknown mesh suffixes and missing folders before any solve work."""
+    from .meshes import check_mesh_path
+
+    for path in paths:
+        check_mesh_path(path)
+
+
 def _print_summary(result, label: str, files: list) -> None:
     d = result.diagnostics
-    print(f"{PROG}: {label}, {result.dim}-D, n={result.n}, method {result.method}")
+    grid = result.grid
+    cells = "x".join(str(c) for c in grid.cells)
+    where = "" if grid.is_unit else " on " + " x ".join(f"[{lo:g}, {hi:g}]" for lo, hi in grid.box)
+    print(f"{PROG}: {label}, {result.dim}-D, cells {cells}{where}, method {result.method}")
     print(f"  converged: {'yes' if result.converged else 'NO'} ({result.message})")
     print(f"  Error: {d.error:.3e}   d^(1/{result.dim}): {d.displacement_root:.4f}   "
           f"iterations: {result.iterations}   function evaluations: {result.function_evaluations}   "
           f"wall time: {result.timings['wall_time']:.3g} s")
     if result.estimated_error is not None:
-        print(f"  estimated vertex error: {result.estimated_error:.2e} ({result.estimated_error * result.n:.2g} of a "
-              f"cell)   smallest corner Jacobian: {d.min_corner_jacobian:.3g}   tangled cells: {d.tangled_cells}")
+        print(f"  estimated vertex error: {result.estimated_error:.2e} "
+              f"({result.estimated_error / grid.cell_size:.2g} of a cell)   smallest corner Jacobian: "
+              f"{d.min_corner_jacobian:.3g}   tangled cells: {d.tangled_cells}")
+    if result.quality is not None:
+        q = result.quality
+        print(f"  cell angles: {q.min_angle:.1f} to {q.max_angle:.1f} degrees   largest aspect ratio: "
+              f"{q.max_aspect_ratio:.3g}   largest skewness: {q.max_skewness:.3g}")
     print("  files: " + ", ".join(str(f) for f in files))
 
 
@@ -212,11 +323,14 @@ def _solve(args) -> int:
     density, label, dim = _density_of(args)
     options = {k: v for k, v in (("tol", args.tol), ("maxiter", args.maxiter), ("stopping", args.stopping))
                if v is not None}
+    if args.mesh:
+        _check_mesh_paths(args.mesh)
     created = _prepare_out(args.out)
     try:
-        result = solve(density, n=args.n, dim=dim, method=args.method, **options)
+        result = solve(density, n=args.n, dim=dim, box=args.box, method=args.method, **options)
         _check_signals()
         files = _write(result, args.out, plots=not args.no_plots)
+        files += _write_meshes(result, args.mesh, args.mesh_cells)
     except BaseException:
         _remove_created(created)  # those still empty
         raise
@@ -286,7 +400,8 @@ def _option_strings(parser: argparse.ArgumentParser) -> set[str]:
     found = set()
     for action in parser._actions:
         found.update(action.option_strings)
-        for sub in (getattr(action, "choices", None) or {}).values():
+        choices = getattr(action, "choices", None)
+        for sub in (choices.values() if isinstance(choices, dict) else ()):
             if isinstance(sub, argparse.ArgumentParser):
                 found |= _option_strings(sub)
     return found

@@ -52,7 +52,6 @@ from itertools import product
 import numpy as np
 
 from ._optional import available, require
-from .grid import axis_scales
 from .stencils import hessian
 
 __all__ = [
@@ -286,13 +285,14 @@ class ControlField:
     constrained: np.ndarray
 
 
-def optimal_controls(diag, cross_plus, cross_minus, f, *, spacing=None, sign_tol: float = 1e-12,
+def optimal_controls(diag, cross_plus, cross_minus, f, *, sign_tol: float = 1e-12,
                      backend: str = "auto") -> ControlField:
     r"""Exact discrete maximum of (3.14)/(3.32) over controls and stencils.
 
-    On cells of unequal widths (``spacing``) the maximum is taken over the
-    controls whose stencils are monotone there, by the change of variables of
-    :func:`scaled_controls`.
+    The differences are those of the physical grid (on unequal cells, each
+    divided by its :math:`h_kh_l`); the admissible sets
+    :math:`\{\sigma_{kl}\alpha_{kl} \ge 0\}` do not depend on the cell
+    widths, so neither do these closed forms (``docs/method.md``).
 
     Parameters
     ----------
@@ -311,17 +311,11 @@ def optimal_controls(diag, cross_plus, cross_minus, f, *, spacing=None, sign_tol
         ``"numba"`` runs the compiled per-vertex kernels of
         :mod:`mkgrid._kernels` (same maximum; tested against this NumPy
         reference); ``"auto"`` uses them when numba is installed.
-    spacing : sequence of float, optional
-        Cell widths :math:`h_k`, one per axis (default: square cells).
 
     Returns
     -------
     ControlField
     """
-    if spacing is not None:
-        s = axis_scales(spacing)
-        if not np.allclose(s, 1.0, rtol=0.0, atol=1e-15):
-            return scaled_controls(diag, cross_plus, cross_minus, f, s, sign_tol=sign_tol, backend=backend)
     if backend not in ("auto", "numpy", "numba"):
         raise ValueError(f"backend must be 'auto', 'numpy' or 'numba', got {backend!r}")
     if backend == "numba" or (backend == "auto" and available("numba")):
@@ -412,36 +406,6 @@ def optimal_controls(diag, cross_plus, cross_minus, f, *, spacing=None, sign_tol
         best_A[..., k, l] = best_A[..., l, k] = np.where(wrong, 0.0, best_A[..., k, l])
     source = d * np.maximum(_det(best_A) * f, 0.0) ** (1.0 / d)
     return ControlField(best, best_A, best_H, source, constrained)
-
-
-def scaled_controls(diag, cross_plus, cross_minus, f, scales, *, sign_tol: float = 1e-12,
-                    backend: str = "auto") -> ControlField:
-    r"""The discrete maximum on cells of widths :math:`h_k = s_k\bar h` (:math:`\prod_k s_k = 1`).
-
-    Notes
-    -----
-    With :math:`S = \mathrm{diag}(s_k)`, put :math:`\hat H = SHS` and
-    :math:`\hat A = S^{-1}AS^{-1}`.  Then :math:`\mathrm{tr}(AH) =
-    \mathrm{tr}(\hat A\hat H)` and :math:`\det A = \det\hat A`, and the
-    stencil of :math:`A` is monotone on the unequal cells exactly when
-    :math:`\hat A` is diagonally dominant (:mod:`mkgrid.stencils`): the
-    condition of square cells.  So the maximum of (3.14)/(3.32) over the
-    monotone controls is the square-cell maximum at :math:`\hat H` (same
-    :math:`f`), and :math:`A = S\hat AS`.  The value returned is that of the
-    scaled problem, :math:`\mu` with :math:`\det(\hat H + \mu I) = f`: it
-    has the sign of the physical one and vanishes exactly where
-    :math:`\det H = f`, so it is the residual of the same discrete equation.
-    The controls are normalised by :math:`\mathrm{tr}\hat A = 1`.
-    """
-    s = np.asarray(scales, dtype=float)
-    d = s.size
-    pairs = [(k, l) for k in range(d) for l in range(k + 1, d)]
-    diag_hat = s**2 * (1.0 + diag) - 1.0
-    cross = np.array([s[k] * s[l] for k, l in pairs])
-    field = optimal_controls(diag_hat, cross_plus * cross, cross_minus * cross, f, sign_tol=sign_tol,
-                             backend=backend)
-    outer = np.multiply.outer(s, s)
-    return ControlField(field.value, field.controls * outer, field.hessian / outer, field.source, field.constrained)
 
 
 def _optimal_controls_numba(diag, cross_plus, cross_minus, f, sign_tol):

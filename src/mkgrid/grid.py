@@ -275,8 +275,8 @@ class Grid:
 
 def axis_scales(spacing) -> np.ndarray:
     r"""The scales :math:`s_k = h_k/\bar h` of cell widths :math:`h_k` (:math:`\bar h` their geometric mean,
-    so :math:`\prod_k s_k = 1`); all ones for square cells.  The monotone stencils and the optimal controls
-    on unequal cells are those of square cells in the variables scaled by them (``docs/method.md``)."""
+    so :math:`\prod_k s_k = 1`); all ones for square cells.  A stencil is monotone on unequal cells exactly when
+    :math:`S^{-1}AS^{-1}` is diagonally dominant (:mod:`mkgrid.stencils`)."""
     hs = np.asarray(spacing, dtype=float)
     return hs / np.exp(np.mean(np.log(hs)))
 

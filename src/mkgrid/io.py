@@ -92,9 +92,11 @@ def save_npz(result, path, *, run_id: str | None = None) -> Path:
 
     Notes
     -----
-    The archive holds ``vertices`` (``(N+1,)*d + (d,)``), ``potential``
-    (``(N+1,)*d``), ``jacobian`` and ``target_jacobian`` (``(N,)*d``, per cell)
-    and ``controls`` (``(N+1,)*d + (d, d)``), all in ``indexing="ij"``, and
+    The archive holds ``vertices`` (``(NX+1, NY+1[, NZ+1], d)``, physical
+    coordinates), ``potential`` (``(NX+1, NY+1[, NZ+1])``), ``jacobian`` and
+    ``target_jacobian`` (``(NX, NY[, NZ])``, per cell) and ``controls``
+    (vertex shape ``+ (d, d)``), all in ``indexing="ij"``, the ``box``
+    (``(d, 2)``: low and high per axis) and ``cells`` (``(d,)``), and
     ``run_id`` (a 0-d string array) when given.
     """
     path = Path(path)
@@ -102,6 +104,8 @@ def save_npz(result, path, *, run_id: str | None = None) -> Path:
         path = path.with_name(path.name + ".npz")
     arrays = {name: np.asarray(getattr(result, name))
               for name in ("vertices", "potential", "jacobian", "target_jacobian", "controls")}
+    arrays["box"] = np.array(result.grid.box, dtype=float)
+    arrays["cells"] = np.array(result.grid.cells, dtype=np.int64)
     if run_id is not None:
         arrays["run_id"] = np.array(str(run_id))
     with atomic_path(path) as tmp, tmp.open("xb") as f:
@@ -244,9 +248,10 @@ def save_vtk(result, path, *, binary: bool = True) -> Path:
 
     Notes
     -----
-    * Points are the new vertices :math:`x'`, x index fastest as VTK requires;
-      2-D grids get :math:`z = 0` and ``DIMENSIONS N+1 N+1 1``.
-    * ``POINT_DATA``: ``density``, :math:`\\rho'` (unit mass) at the new vertices.
+    * Points are the new vertices :math:`x'` (physical coordinates), x index
+      fastest as VTK requires; 2-D grids get :math:`z = 0` and
+      ``DIMENSIONS NX+1 NY+1 1``.
+    * ``POINT_DATA``: ``density``, :math:`\\rho'` (mean one over the box) at the new vertices.
     * ``CELL_DATA``: ``jacobian`` (:math:`J_{num}`, the cell volumes) and
       ``target_jacobian`` (:math:`J' = 1/\\rho'` at the cell centres).
 
@@ -257,14 +262,16 @@ def save_vtk(result, path, *, binary: bool = True) -> Path:
     path = Path(path)
     vertices = np.asarray(result.vertices, dtype=float)
     d = vertices.shape[-1]
-    n = result.n
+    grid = result.grid
     points = vtk_order(vertices, vector=True)
     if d == 2:
         points = np.column_stack([points, np.zeros(len(points))])
-    dims = (n + 1, n + 1, n + 1 if d == 3 else 1)
-    npts, ncells = points.shape[0], n**d
-    rho = result.density(np.clip(vertices, 0.0, 1.0))
-    title = " ".join(f"mkgrid {d}-D grid, n={n}, method={result.method}, density={result.density.name}".split())
+    dims = tuple(grid.shape) + ((1,) if d == 2 else ())
+    npts, ncells = points.shape[0], math.prod(grid.cells)
+    rho = result.density(np.clip(vertices, grid.lower, grid.upper))
+    cells = "x".join(str(c) for c in grid.cells)
+    title = " ".join(f"mkgrid {d}-D grid, cells={cells}, method={result.method}, density={result.density.name}"
+                     .split())
     with atomic_path(path) as tmp, tmp.open("xb") as f:
         def line(text):
             f.write((text + "\n").encode("ascii", "replace"))

@@ -51,12 +51,12 @@ and the coefficients of :math:`L_A` are
 
 They are monotone exactly when
 :math:`\alpha_{kk}/h_k \ge \sum_{l \ne k}|\alpha_{kl}|/h_l` for every
-:math:`k`, i.e. when the *scaled* control :math:`\hat A = S^{-1}AS^{-1}`,
+:math:`k`, i.e. when the scaled control :math:`S^{-1}AS^{-1}`,
 :math:`S = \mathrm{diag}(h_k/\bar h)`, is diagonally dominant (square
 cells: conditions (3.10), (3.12) and (3.24)-(3.31), whose printed
 coefficient lists contain sign typos; see ``docs/method.md``).  Any
 reference :math:`\bar h` gives the same condition; mkgrid takes the
-geometric mean, so that :math:`\det S = 1`.
+geometric mean.
 """
 
 from __future__ import annotations

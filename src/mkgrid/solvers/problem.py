@@ -82,7 +82,7 @@ class Problem:
             rho = extended_density(self.density, vertices)
         if not np.all(np.isfinite(rho) & (rho > 0)):
             self.density.check_values(rho, vertices, " (near a moved vertex)")
-        field = optimal_controls(diag, cp, cm, 1.0 / rho, spacing=h)
+        field = optimal_controls(diag, cp, cm, 1.0 / rho)
         self.timer.controls += time.perf_counter() - t
         return State(v, vertices, field, rho, dual)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
+from functools import cached_property
 
 import numpy as np
 
@@ -98,6 +99,49 @@ class GridResult:
     peak_memory_mib: float
     estimate: ErrorEstimate | None = None
     continuation_steps: int = 0
+    quality: object = None
+
+    # -- the map and meshes ---------------------------------------------------
+
+    @cached_property
+    def grid_map(self):
+        """The map :math:`x \\mapsto x' = \\nabla u(x)` between the vertices (:class:`mkgrid.mapping.GridMap`)."""
+        from ..mapping import GridMap
+
+        return GridMap(self.grid, self.vertices)
+
+    def map(self, points) -> np.ndarray:
+        """:math:`x' = \\nabla u(x)` at ``points`` (shape ``(..., d)``) anywhere in the box: the vertices at the
+        vertices, C¹ between them (:class:`mkgrid.mapping.GridMap`)."""
+        return self.grid_map(points)
+
+    def inverse_map(self, points) -> np.ndarray:
+        """The point ``x`` with ``map(x) = points`` (shape ``(..., d)``, in the box)."""
+        return self.grid_map.inverse(points)
+
+    def to_meshio(self, cells: str | None = None, diagonal: str = "shorter"):
+        """The grid as a :class:`meshio.Mesh` (:func:`mkgrid.meshes.grid_mesh`).
+
+        ``cells``: ``"quad"`` (2-D default) or ``"triangle"``, ``"hexahedron"``
+        (3-D default) or ``"tetra"``.  Point data: ``density`` (:math:`\\rho'`
+        at the moved vertices) and ``potential``; cell data: ``jacobian``,
+        ``target_jacobian`` and the cells' ``min_angle``; boundary sides tagged.
+        """
+        from ..meshes import grid_mesh
+
+        cells = cells or ("quad" if self.dim == 2 else "hexahedron")
+        rho = self.density(np.clip(self.vertices, self.grid.lower, self.grid.upper))
+        cell_data = {"jacobian": self.jacobian, "target_jacobian": self.target_jacobian}
+        if self.quality is not None:
+            cell_data["min_angle"] = self.quality.cell_min_angle
+        return grid_mesh(self.vertices, cells=cells, diagonal=diagonal,
+                         point_data={"density": rho, "potential": self.potential}, cell_data=cell_data)
+
+    def save_mesh(self, path, cells: str | None = None, diagonal: str = "shorter"):
+        """Write :meth:`to_meshio` to ``path``, the format from its suffix (:func:`mkgrid.meshes.save_mesh`)."""
+        from ..meshes import save_mesh
+
+        return save_mesh(self.to_meshio(cells, diagonal), path)
 
     @property
     def estimated_error(self) -> float | None:
@@ -169,6 +213,7 @@ class GridResult:
             **(self.estimate.as_dict() if self.estimate is not None else
                {"estimated_error": None, "estimate_coarse_n": None, "estimate_coarse_cells": None}),
             "under_resolved": self.under_resolved, "continuation_steps": self.continuation_steps,
+            "quality": None if self.quality is None else self.quality.as_dict(),
             "options": {f.name: getattr(self.options, f.name) for f in fields(self.options)},
         }
 
