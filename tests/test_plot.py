@@ -101,11 +101,15 @@ def test_plot_slice(result3):
 
 def test_thesis_slices(result3):
     assert plot.thesis_slices(result3) == [(2, 0.5), (2, 0.125), (2, 0.031)]
-    fake = type("R", (), {"density": mkgrid.example(6).density})()
+    unit = mkgrid.Grid(4, 3)
+    fake = type("R", (), {"density": mkgrid.example(6).density, "grid": unit})()
     assert plot.thesis_slices(fake)[:4] == [(2, 0.525), (2, 0.25), (2, 0.125), (1, 0.525)]
     assert len(plot.thesis_slices(fake)) == 9
-    other = type("R", (), {"density": mkgrid.Density(lambda x, y, z: 1 + x, 3, name="mine")})()
+    other = type("R", (), {"density": mkgrid.Density(lambda x, y, z: 1 + x, 3, name="mine"), "grid": unit})()
     assert plot.thesis_slices(other) == [(2, 0.5), (2, 0.25), (2, 0.125)]
+    # on a box the planes are the same fractions of its sides
+    boxed = type("R", (), {"density": other.density, "grid": mkgrid.Grid(4, 3, ((0, 1), (0, 1), (-1, 3)))})()
+    assert plot.thesis_slices(boxed) == [(2, 1.0), (2, 0.0), (2, -0.5)]
 
 
 def _is_png(path):

@@ -62,12 +62,19 @@ def _as_density(density, dim):
     return as_density(density, dim)
 
 
-def _plane_points(dim, resolution, axis, value):
+def _box(dens):
+    """The density's box (its own, else the unit box)."""
+    return dens.domain
+
+
+def _plane_points(dim, resolution, axis, value, box=None):
+    box = box or ((0.0, 1.0),) * dim
+    others = (0, 1) if dim == 2 else tuple(k for k in range(3) if k != axis)
+    (p0, p1), (q0, q1) = box[others[0]], box[others[1]]
     t = (np.arange(resolution) + 0.5) / resolution
-    P, Q = np.meshgrid(t, t, indexing="xy")  # rows: second in-plane coordinate
+    P, Q = np.meshgrid(p0 + (p1 - p0) * t, q0 + (q1 - q0) * t, indexing="xy")  # rows: second in-plane coordinate
     if dim == 2:
         return np.stack([P, Q], axis=-1), (0, 1)
-    others = tuple(k for k in range(3) if k != axis)
     pts = np.empty(P.shape + (3,))
     pts[..., others[0]] = P
     pts[..., others[1]] = Q
@@ -76,7 +83,7 @@ def _plane_points(dim, resolution, axis, value):
 
 
 def plot_density(density, dim=2, ax=None, resolution=200, *, z=0.5, axis=2, cmap="viridis", colorbar=True):
-    r"""Image of :math:`\rho'` on the unit square (as the left of Fig 4.3).
+    r"""Image of :math:`\rho'` on its box (as the left of Fig 4.3, on the unit square).
 
     Parameters
     ----------
@@ -105,9 +112,11 @@ def plot_density(density, dim=2, ax=None, resolution=200, *, z=0.5, axis=2, cmap
     """
     dens = _as_density(density, dim)
     ax = _new_axes(ax)
-    pts, (p, q) = _plane_points(dens.dim, resolution, axis, z)
+    box = _box(dens)
+    pts, (p, q) = _plane_points(dens.dim, resolution, axis, z, box)
     vals = dens(pts)
-    im = ax.imshow(vals, origin="lower", extent=(0, 1, 0, 1), cmap=cmap, interpolation="nearest")
+    extent = (*box[p], *box[q])
+    im = ax.imshow(vals, origin="lower", extent=extent, cmap=cmap, interpolation="nearest")
     ax.set_xlabel(_NAMES[p])
     ax.set_ylabel(_NAMES[q])
     title = "ρ'" if dens.dim == 2 else f"ρ' on {_NAMES[axis]} = {z:g}"
@@ -118,7 +127,7 @@ def plot_density(density, dim=2, ax=None, resolution=200, *, z=0.5, axis=2, cmap
 
 
 def plot_density_surface(density, ax=None, resolution=60, *, dim=2, z=0.5, axis=2, cmap="viridis"):
-    r"""Mesh plot of :math:`\rho'` over the unit square (as the right of Fig 4.3).
+    r"""Mesh plot of :math:`\rho'` over its box (as the right of Fig 4.3).
 
     Parameters
     ----------
@@ -141,9 +150,9 @@ def plot_density_surface(density, ax=None, resolution=60, *, dim=2, z=0.5, axis=
     """
     dens = _as_density(density, dim)
     ax = _new_axes(ax, projection="3d")
-    t = np.linspace(0.0, 1.0, resolution)
-    P, Q = np.meshgrid(t, t, indexing="xy")
-    _, (p, q) = _plane_points(dens.dim, 2, axis, z)
+    box = _box(dens)
+    _, (p, q) = _plane_points(dens.dim, 2, axis, z, box)
+    P, Q = np.meshgrid(np.linspace(*box[p], resolution), np.linspace(*box[q], resolution), indexing="xy")
     pts = np.zeros(P.shape + (dens.dim,))
     pts[..., p], pts[..., q] = P, Q
     if dens.dim == 3:
@@ -175,18 +184,20 @@ def plot_grid(vertices, ax=None, *, color="k", linewidth=0.5, title=None):
     Returns
     -------
     matplotlib.axes.Axes
-        With equal aspect and limits ``[0, 1]``.
+        With equal aspect and the limits of the vertices (the box).
     """
     from matplotlib.collections import LineCollection
 
     v = np.asarray(vertices, dtype=float)
     if v.ndim != 3 or v.shape[-1] != 2:
-        raise ValueError(f"plot_grid needs vertices shaped (M, M, 2), got {v.shape}")
+        raise ValueError(f"plot_grid needs vertices shaped (MX, MY, 2), got {v.shape}")
     ax = _new_axes(ax)
     lines = [v[i, :, :] for i in range(v.shape[0])] + [v[:, j, :] for j in range(v.shape[1])]
     ax.add_collection(LineCollection(lines, colors=color, linewidths=linewidth))
-    ax.set_xlim(0.0, 1.0)
-    ax.set_ylim(0.0, 1.0)
+    finite = v[np.all(np.isfinite(v), axis=-1)]
+    if finite.size:
+        ax.set_xlim(float(finite[:, 0].min()), float(finite[:, 0].max()))
+        ax.set_ylim(float(finite[:, 1].min()), float(finite[:, 1].max()))
     ax.set_aspect("equal")
     if title:
         ax.set_title(title)
@@ -386,18 +397,23 @@ def plot_slice(result, axis=2, value=0.5, axes=None, *, resolution=200):
     others = [a for a in range(3) if a != axis]
     mean = float(surface[..., axis].mean())
     plot_grid(surface[..., others], ax=axes[1],
-              title=f"grid plane {k} ({_NAMES[axis]} ≈ {mean:.3g}), n={result.n}")
+              title=f"grid plane {k} ({_NAMES[axis]} ≈ {mean:.3g}), cells {_cells(result)}")
     axes[1].set_xlabel(_NAMES[others[0]])
     axes[1].set_ylabel(_NAMES[others[1]])
     return axes[:2]
 
 
+def _cells(result) -> str:
+    return " x ".join(str(c) for c in result.grid.cells)
+
+
 def thesis_slices(result) -> list[tuple[int, float]]:
-    """The (axis, value) slice planes of the thesis's pictures for ``result``'s example, else z' = 0.5, 0.25, 0.125."""
+    """The (axis, value) slice planes of the thesis's pictures for ``result``'s example, else z' = 0.5, 0.25, 0.125
+    (as fractions of the box's side along that axis)."""
     m = re.fullmatch(r"example (\d+)", str(result.density.name))
-    if m and int(m.group(1)) in _THESIS_SLICES:
-        return list(_THESIS_SLICES[int(m.group(1))])
-    return list(_DEFAULT_SLICES)
+    planes = _THESIS_SLICES[int(m.group(1))] if m and int(m.group(1)) in _THESIS_SLICES else _DEFAULT_SLICES
+    lo, L = result.grid.lower, result.grid.lengths
+    return [(a, float(lo[a] + v * L[a])) for a, v in planes]
 
 
 def save_figures(result, outdir, *, dpi=110, slices=None) -> list[Path]:
@@ -444,7 +460,7 @@ def save_figures(result, outdir, *, dpi=110, slices=None) -> list[Path]:
         plot_density_surface(result.density, ax=fig.add_subplot(1, 2, 2, projection="3d"))
         save(fig, "density.png")
         fig = Figure(figsize=(6, 6), layout="constrained")
-        plot_grid(result.vertices, ax=fig.add_subplot(), title=f"new grid, {result.n} x {result.n} cells")
+        plot_grid(result.vertices, ax=fig.add_subplot(), title=f"new grid, {_cells(result)} cells")
         save(fig, "grid.png")
     else:
         fig = Figure(figsize=(6, 5), layout="constrained")
@@ -468,6 +484,6 @@ def save_figures(result, outdir, *, dpi=110, slices=None) -> list[Path]:
     else:
         fig = Figure(figsize=(10, 4), layout="constrained")
         plot_history(result.history, axes=[fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)])
-    fig.suptitle(f"{result.method}, n={result.n}: convergence")
+    fig.suptitle(f"{result.method}, cells {_cells(result)}: convergence")
     save(fig, "history.png")
     return paths
