@@ -68,7 +68,7 @@ def test_solve_defaults(monkeypatch, capsys, tmp_path):
     monkeypatch.chdir(tmp_path)
     code, out, _ = _run(capsys)
     assert code == 0
-    assert seen == {"density": 1, "n": 80, "dim": 2, "method": "newton"}
+    assert seen == {"density": 1, "n": 80, "dim": 2, "box": None, "method": "newton"}
     assert (tmp_path / "mkgrid-out" / "grid.vtk").exists()
     assert all((tmp_path / "mkgrid-out" / p).exists() for p in PNGS)
 
@@ -149,7 +149,7 @@ def test_unparsable_expression(capsys, tmp_path):
 def test_usage_errors_return_2(capsys):
     code, out, err = _run(capsys, "solve", "--n", "abc")
     assert code == 2 and out == ""
-    assert err == "mkgrid: error: argument --n: invalid int value: 'abc'\n"
+    assert err == "mkgrid: error: argument --n: --n must be N or NX,NY[,NZ] (whole numbers), got 'abc'\n"
     code, _, err = _run(capsys, "reproduce")
     assert code == 2 and err == "mkgrid: error: the following arguments are required: --example\n"
     code, _, err = _run(capsys, "frobnicate")

@@ -37,7 +37,8 @@ def test_npz_round_trip(which, request, tmp_path):
     path = save_npz(r, tmp_path / "grid")
     assert path.name == "grid.npz" and path.exists()
     data = load_npz(path)
-    assert set(data) == {"vertices", "potential", "jacobian", "target_jacobian", "controls"}
+    assert set(data) == {"vertices", "potential", "jacobian", "target_jacobian", "controls", "box", "cells"}
+    assert data["cells"].tolist() == list(r.cells) and data["box"].tolist() == [[0.0, 1.0]] * r.dim
     m, d = r.n + 1, r.dim
     assert data["vertices"].shape == (m,) * d + (d,)
     assert data["potential"].shape == (m,) * d
@@ -96,7 +97,7 @@ def test_vtk_2d_header_and_meshio(result2, tmp_path):
     path = save_vtk(r, tmp_path / "grid.vtk", binary=False)
     lines, keys = _header(path)
     assert lines[0] == "# vtk DataFile Version 3.0"
-    assert lines[1].startswith("mkgrid 2-D grid, n=12")
+    assert lines[1].startswith("mkgrid 2-D grid, cells=12x12")
     assert lines[2] == "ASCII"
     assert lines[3] == "DATASET STRUCTURED_GRID"
     assert lines[4] == "DIMENSIONS 13 13 1"
