@@ -12,10 +12,10 @@ from .density import Density
 from .errors import ConvergenceWarning, InputError, MassQuadratureWarning
 from .examples import EXAMPLES, exact_map, example
 from .grid import Grid
-from .solvers import EXIT_CODES, METHODS, GridResult, NewtonOptions, Status, ThesisOptions, solve
+from .solvers import EXIT_CODES, METHODS, GridResult, NewtonOptions, Status, ThesisOptions, follow, solve
 
 __version__ = "0.1.0"
 
-__all__ = ["solve", "GridResult", "NewtonOptions", "ThesisOptions", "METHODS", "Status", "EXIT_CODES",
+__all__ = ["solve", "follow", "GridResult", "NewtonOptions", "ThesisOptions", "METHODS", "Status", "EXIT_CODES",
            "Density", "Grid", "example", "EXAMPLES", "exact_map", "InputError", "MassQuadratureWarning",
            "ConvergenceWarning"]

@@ -56,6 +56,7 @@ Norms
 """
 
 from .driver import solve
+from .follow import follow
 from .newton import NULL_SPACE_SHIFT, policy_iteration
 from .options import METHODS, NewtonOptions, ThesisOptions, default_tol, make_options
 from .problem import Problem, State, Timer
@@ -63,6 +64,6 @@ from .result import GridResult, IterationRecord
 from .status import EXIT_CODES, Status
 from .thesis import thesis_algorithm
 
-__all__ = ["NewtonOptions", "ThesisOptions", "IterationRecord", "GridResult", "METHODS", "solve",
+__all__ = ["follow", "NewtonOptions", "ThesisOptions", "IterationRecord", "GridResult", "METHODS", "solve",
            "policy_iteration", "thesis_algorithm", "Problem", "State", "Timer", "default_tol", "make_options",
            "NULL_SPACE_SHIFT", "Status", "EXIT_CODES"]

@@ -31,10 +31,14 @@ __all__ = ["solve"]
 log = logging.getLogger(__name__)
 
 
-def _solve_level(grid: Grid, density: Density, opts, v0: np.ndarray, timer: Timer):
-    """Newton from ``v0`` on one grid; where it fails, continuation in the density from the identity."""
+def _solve_level(grid: Grid, density: Density, opts, v0: np.ndarray, timer: Timer, backend=None):
+    """Newton from ``v0`` on one grid; where it fails, continuation in the density from the identity.
+
+    ``backend`` (a linear solver for ``grid``) is reused when given: its
+    multigrid hierarchy survives from one call to the next.
+    """
     problem = Problem(grid, density, timer, average=opts.average_density)
-    backend = make_linear_solver(opts.linear_solver, grid)
+    backend = backend if backend is not None else make_linear_solver(opts.linear_solver, grid)
     out = policy_iteration(problem, opts, v0, backend)
     if out.converged or out.status is Status.MAX_ITERATIONS or not opts.continuation:
         return out, backend
@@ -201,6 +205,35 @@ def solve(density=1, *, n=80, dim: int | None = None, box=None, method: str = "n
     -------
     GridResult
     """
+    grid, opts = _setup(density, n, dim, box, method, options)
+    v0 = None
+    if initial_potential is not None:
+        u0 = np.asarray(initial_potential, dtype=float)
+        if u0.shape != grid.shape:
+            raise InputError(f"initial_potential has shape {u0.shape}, expected {grid.shape} for cells "
+                             f"{grid.cells}, dim={grid.dim}")
+        if not np.all(np.isfinite(u0)):
+            raise InputError("initial_potential contains non-finite values")
+        v0 = u0 - grid.quadratic()
+    dens = _bind(density, grid)
+    t_start = _startup()
+    t0 = time.perf_counter()
+    unit = dens.normalized()
+    t_norm = time.perf_counter() - t0
+    timer = Timer()
+    coarse_history: list = []
+    t0 = time.perf_counter()
+    out, backend, levels = _run(grid, unit, method, opts, timer, coarse_history, v0=v0)
+    # an estimate of the discretisation error only means something for a solved discrete system
+    estimate = _estimate(grid, unit, opts, timer, levels, out.state.vertices) if out.converged else None
+    wall = time.perf_counter() - t0
+    timings = {"normalisation": t_norm, "startup": t_start, "wall_time": wall}
+    return _result(grid, method, opts, unit, out, backend, coarse_history, estimate, timer, timings,
+                   continuation_steps=sum(o.continuation_steps for _, o in levels), stacklevel=3)
+
+
+def _setup(density, n, dim, box, method, options) -> tuple[Grid, object]:
+    """The grid (memory checked before anything is allocated) and the validated options of a solve."""
     if dim is None:
         dim = _dimension(density, n, box)
     if box is None and isinstance(density, Density) and density.box is not None:
@@ -213,45 +246,40 @@ def solve(density=1, *, n=80, dim: int | None = None, box=None, method: str = "n
         from ..examples import example  # the example's lambda parameters (Tables 4.1-4.6) unless overridden
 
         options = {**example(int(density)).thesis_options, **options}
-    opts = make_options(method, options, max(grid.cells))
-    v0 = None
-    if initial_potential is not None:
-        u0 = np.asarray(initial_potential, dtype=float)
-        if u0.shape != grid.shape:
-            raise InputError(f"initial_potential has shape {u0.shape}, expected {grid.shape} for cells "
-                             f"{grid.cells}, dim={grid.dim}")
-        if not np.all(np.isfinite(u0)):
-            raise InputError("initial_potential contains non-finite values")
-        v0 = u0 - grid.quadratic()
-    dens = as_density(density, dim, grid.box)
+    return grid, make_options(method, options, max(grid.cells))
+
+
+def _bind(density, grid: Grid) -> Density:
+    """The density on the grid's box, checked on a lattice finer than the grid."""
+    dens = as_density(density, grid.dim, grid.box)
     # a sample finer than the grid: vertices, cell centres, edge and face midpoints
     dens.validate_lattice(grid.cells)
+    return dens
+
+
+def _startup() -> float:
+    """Import PyAMG and load the compiled kernels (start-up, not solve time); the seconds it took."""
     t0 = time.perf_counter()
-    # start-up, not solve: import PyAMG and load the compiled kernels before the clock starts
     preload()
     if available("numba"):
         from .._kernels import warm_up
 
         warm_up()
-    t_start = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    unit = dens.normalized()
-    t_norm = time.perf_counter() - t0
-    timer = Timer()
-    coarse_history: list = []
-    t0 = time.perf_counter()
-    out, backend, levels = _run(grid, unit, method, opts, timer, coarse_history, v0=v0)
+    return time.perf_counter() - t0
+
+
+def _result(grid: Grid, method: str, opts, unit: Density, out, backend, coarse_history: list, estimate, timer: Timer,
+            timings: dict, *, continuation_steps: int, stacklevel: int = 2) -> GridResult:
+    """The result object of a finished solve: diagnostics, the final status, timings and the warnings."""
     st = out.state
-    # an estimate of the discretisation error only means something for a solved discrete system
-    estimate = _estimate(grid, unit, opts, timer, levels, st.vertices) if out.converged else None
-    wall = time.perf_counter() - t0
     v = st.v - float(np.sum(st.v * grid.trapezoid_weights()))
     diagnostics, J, target = diagnose(st.vertices, grid.points, unit, grid)
     status, message = _usable(out, st, diagnostics)
     if status is not Status.CONVERGED:
         log.warning("%s: %s", status.value, message)
+    quality = _quality(st.vertices)
     timings = {"controls": timer.controls, "assembly": timer.assembly, "setup": timer.setup,
-               "solve": timer.solve, "normalisation": t_norm, "startup": t_start, "wall_time": wall}
+               "solve": timer.solve, **timings}
     result = GridResult(
         grid=grid, method=method, options=opts, density=unit,
         vertices=st.vertices, potential=grid.quadratic() + v, controls=st.field.controls, value=st.value,
@@ -262,13 +290,26 @@ def solve(density=1, *, n=80, dim: int | None = None, box=None, method: str = "n
         constrained_points=int(st.field.constrained.sum()),
         mass_scale=unit.scale, mass_error_estimate=unit.mass().relative_error_estimate,
         timings=timings, linear_solver=backend.name, linear_iterations=backend.stats.iterations,
-        peak_memory_mib=_peak_memory_mib(), estimate=estimate,
-        continuation_steps=sum(o.continuation_steps for _, o in levels),
+        peak_memory_mib=_peak_memory_mib(), estimate=estimate, continuation_steps=continuation_steps,
+        quality=quality,
     )
     if result.under_resolved:
         what = (f"the estimated vertex error {estimate.error:.2g} is {estimate.error / grid.cell_size:.2g} of a cell"
                 if estimate is not None else f"no grid of about half the cells {tuple(c // 2 for c in grid.cells)} "
                                              f"could be solved for an error estimate")
         warnings.warn(f"the grid does not resolve the density: {what}; use a larger n or smooth the density",
-                      UnderResolvedWarning, stacklevel=2)
+                      UnderResolvedWarning, stacklevel=stacklevel)
+    if quality is not None and np.all(np.isfinite(st.vertices)):
+        from ..quality import warn_if_poor
+
+        warn_if_poor(quality, stacklevel=stacklevel)
     return result
+
+
+def _quality(vertices: np.ndarray):
+    """Shape quality of the cells (:func:`mkgrid.quality.grid_quality`); ``None`` for a non-finite grid."""
+    if not np.all(np.isfinite(vertices)):
+        return None
+    from ..quality import grid_quality
+
+    return grid_quality(vertices)

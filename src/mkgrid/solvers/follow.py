@@ -1,0 +1,162 @@
+r"""Grids that follow a changing density: one solve per frame, each warm-started from the last.
+
+:func:`follow` takes an iterable of densities (anything :func:`~mkgrid.solve`
+accepts: expressions, callables, arrays, :class:`~mkgrid.density.Density`
+objects) and yields one :class:`~mkgrid.solvers.result.GridResult` per
+density, in order, lazily (a generator: frame ``k + 1`` is not read before
+frame ``k``'s result is taken).
+
+What is reused from frame to frame
+----------------------------------
+Everything that does not depend on the density: the grid, the validated
+options, the stencil pattern (cached per grid), the start-up (PyAMG import,
+compiled kernels: once), and the linear solvers of the fine grid and of the
+grid of half the cells that gives the error estimate, whose multigrid
+V-cycles are kept while they still precondition well (rebuilt when a solve
+needs more than twice the iterations of the first after the last rebuild,
+:class:`~mkgrid.linalg.MultigridSolver`).
+
+The initial guess
+-----------------
+Frame 0 is solved as :func:`~mkgrid.solve` would (coarse to fine from the
+identity).  Frame 1 starts from frame 0's potential, every later frame from
+the linear extrapolation :math:`v_k = 2v_{k-1} - v_{k-2}` of the last two
+(:math:`v = u - \tfrac12|x|^2`); the estimate's coarse grid likewise.  If
+Newton's method fails from the extrapolated guess it is retried from the last
+solution, and if that fails too the frame is solved cold, as frame 0.  A
+frame whose final status is not ``converged`` is yielded as it is (its
+``status`` says why); the next frame does not start from it but from the
+last converged frames.
+
+The frames' masses are computed each time (the density changes); a
+:class:`~mkgrid.density.Density` built from samples carries its exact mass,
+so no quadrature runs for it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import replace
+
+import numpy as np
+
+from ..errors import InputError
+from ..linalg import make_linear_solver
+from .driver import _bind, _estimate_tol, _nested_solve, _result, _setup, _solve_level, _startup
+from .estimate import estimate_error
+from .problem import Timer
+from .result import GridResult
+
+__all__ = ["follow"]
+
+
+def _guess(previous: list[np.ndarray], extrapolate: bool) -> list[np.ndarray]:
+    """Initial guesses in the order they are tried: the extrapolation of the last two, then the last."""
+    if not previous:
+        return []
+    if extrapolate and len(previous) >= 2:
+        return [2.0 * previous[-1] - previous[-2], previous[-1]]
+    return [previous[-1]]
+
+
+def follow(densities: Iterable, *, n=80, dim: int | None = None, box=None, method: str = "newton",
+           extrapolate: bool = True, **options) -> Iterator[GridResult]:
+    r"""Solve for each density in turn, each solve warm-started from the previous ones (module notes).
+
+    Parameters
+    ----------
+    densities : iterable
+        The frames: anything :func:`~mkgrid.solve` accepts as ``density``, all
+        of one dimension and (for sampled data) on one box.
+    n, dim, box
+        As for :func:`~mkgrid.solve`, fixed for all frames.
+    method : {"newton", "policy"}
+        Algorithm 1 (``"thesis"``) has no warm start and is refused.
+    extrapolate : bool
+        Start frame ``k`` from :math:`2v_{k-1} - v_{k-2}` (default) rather than
+        from :math:`v_{k-1}`.
+    **options
+        Options of the method (:class:`~mkgrid.solvers.options.NewtonOptions`).
+
+    Yields
+    ------
+    GridResult
+        One per density.  ``timings["fine_iterations"]`` is the time of the
+        Newton iterations on the fine grid, ``timings["wall_time"]`` the whole
+        frame (estimate included), ``timings["normalisation"]`` the mass.
+
+    Raises
+    ------
+    InputError
+        For a bad density (naming the frame), ``method="thesis"``, or a frame
+        of another dimension or box than the first.
+    """
+    if method not in ("newton", "policy"):
+        raise InputError(f"follow supports method 'newton' or 'policy', got {method!r} (Algorithm 1 has no warm "
+                         f"start)")
+    frames = iter(densities)
+    try:
+        first = next(frames)
+    except StopIteration:
+        return
+    grid, opts = _setup(first, n, dim, box, method, options)
+    t_start = _startup()
+    fine_backend = make_linear_solver(opts.linear_solver, grid)
+    cells = tuple(c // 2 for c in grid.cells)
+    coarse = grid.with_cells(cells) if min(cells) >= 2 else None
+    coarse_opts = replace(opts, tol=_estimate_tol(coarse)) if coarse is not None else None
+    coarse_backend = make_linear_solver(opts.linear_solver, coarse) if coarse is not None else None
+    fine_previous: list[np.ndarray] = []
+    coarse_previous: list[np.ndarray] = []
+
+    def frames_with_first():
+        yield first
+        yield from frames
+
+    for index, density in enumerate(frames_with_first()):
+        try:
+            dens = _bind(density, grid)
+        except InputError as exc:
+            raise InputError(f"frame {index}: {exc}") from None
+        t0 = time.perf_counter()
+        unit = dens.normalized()
+        t_norm = time.perf_counter() - t0
+        timer = Timer()
+        coarse_history: list = []
+        t0 = time.perf_counter()
+        out, backend, levels, t_fine = None, fine_backend, [], 0.0
+        for guess in _guess(fine_previous, extrapolate):
+            t1 = time.perf_counter()
+            out, _ = _solve_level(grid, unit, opts, guess, timer, backend=fine_backend)
+            t_fine += time.perf_counter() - t1
+            levels = [(grid, out)]
+            if out.converged:
+                break
+        if out is None or not out.converged:
+            t1 = time.perf_counter()
+            out, backend, levels = _nested_solve(grid, unit, opts, timer, coarse_history)
+            t_fine += time.perf_counter() - t1
+        estimate = None
+        if out.converged and coarse is not None:
+            solved = {g.cells: o for g, o in levels if o.converged}
+            coarse_out = solved.get(cells)
+            for guess in ([] if coarse_out is not None else _guess(coarse_previous, extrapolate)):
+                coarse_out, _ = _solve_level(coarse, unit, coarse_opts, guess, timer, backend=coarse_backend)
+                if coarse_out.converged:
+                    break
+            if coarse_out is None or not coarse_out.converged:
+                coarse_out, _, _ = _nested_solve(coarse, unit, coarse_opts, timer, [])
+            if coarse_out.converged:
+                estimate = estimate_error(out.state.vertices, coarse_out.state.vertices, grid, coarse)
+                coarse_previous = (coarse_previous + [coarse_out.state.v])[-2:]
+            else:
+                coarse_previous = []
+        wall = time.perf_counter() - t0
+        timings = {"normalisation": t_norm, "startup": t_start if index == 0 else 0.0, "wall_time": wall,
+                   "fine_iterations": t_fine}
+        result = _result(grid, method, opts, unit, out, backend, coarse_history, estimate, timer, timings,
+                         continuation_steps=sum(o.continuation_steps for _, o in levels), stacklevel=3)
+        if result.converged:
+            fine_previous = (fine_previous + [out.state.v])[-2:]
+        yield result

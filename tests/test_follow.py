@@ -1,0 +1,84 @@
+"""mkgrid.follow: one result per density, warm-started, equal to cold solves up to the tolerance."""
+
+import warnings
+
+import numpy as np
+import pytest
+
+import mkgrid
+from mkgrid.errors import InputError
+
+
+def _bump(t):
+    cx, cy = 0.35 + 0.3 * t, 0.5 + 0.1 * np.sin(2 * np.pi * t)
+    return lambda x, y: 1 + 4 * np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / 0.02)
+
+
+@pytest.fixture(scope="module")
+def moving():
+    frames = [_bump(k / 19) for k in range(20)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        cold = [mkgrid.solve(f, n=32, tol=1e-9) for f in frames]
+        warm = list(mkgrid.follow(frames, n=32, tol=1e-9))
+    return cold, warm
+
+
+def test_one_converged_result_per_frame_equal_to_cold_solves(moving):
+    cold, warm = moving
+    assert len(warm) == len(cold) == 20
+    for c, w in zip(cold, warm):
+        assert w.converged and w.status == "converged"
+        # both met the residual tolerance 1e-9: the grids agree far below the discretisation error
+        assert np.abs(c.vertices - w.vertices).max() < 1e-5
+        assert w.estimated_error == pytest.approx(c.estimated_error, rel=0.05)
+        assert w.timings["fine_iterations"] <= w.timings["wall_time"]
+
+
+def test_extrapolated_warm_starts_need_no_more_fine_iterations(moving):
+    """From the extrapolated guess the fine grid needs no more Newton iterations than a cold solve from its
+    coarse-to-fine start (which also solves every coarser level), and fewer than from the last frame alone
+    (measured at 20 frames: 3.0, 3.0 and 4.0 on average)."""
+    cold, warm = moving
+    frames = [_bump(k / 19) for k in range(20)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        last = list(mkgrid.follow(frames, n=32, tol=1e-9, extrapolate=False))
+    mean = {name: np.mean([r.iterations for r in runs[2:]]) for name, runs in
+            (("cold", cold), ("warm", warm), ("last", last))}
+    assert mean["warm"] <= mean["cold"] and mean["warm"] < mean["last"], mean
+    # a frame that repeats the previous density starts at the solution
+    same = list(mkgrid.follow([_bump(0.3)] * 3, n=16, tol=1e-9))
+    assert same[2].iterations <= 1 and np.abs(same[2].vertices - same[0].vertices).max() < 1e-8
+
+
+def test_follow_is_lazy_and_accepts_any_density_kind():
+    seen = []
+
+    def frames():
+        for k, f in enumerate(["1 + x", lambda x, y: 1 + x, mkgrid.Density(lambda x, y: 1 + x, 2)]):
+            seen.append(k)
+            yield f
+
+    it = mkgrid.follow(frames(), n=16)
+    first = next(it)
+    assert seen == [0] and first.converged
+    rest = list(it)
+    assert seen == [0, 1, 2] and all(r.converged for r in rest)
+    for r in rest:  # the same density three ways: the same grid
+        assert np.abs(r.vertices - first.vertices).max() < 1e-5
+
+
+def test_empty_input_yields_nothing():
+    assert list(mkgrid.follow([], n=16)) == []
+
+
+def test_bad_frames_and_options_are_named():
+    with pytest.raises(InputError, match="follow supports method 'newton' or 'policy'"):
+        list(mkgrid.follow(["1 + x"], n=8, method="thesis"))
+    with pytest.raises(InputError, match=r"frame 1: .*not positive"):
+        list(mkgrid.follow(["1 + x", "x - 0.5"], n=8))
+    with pytest.raises(InputError, match=r"frame 1: .*3-D but dim=2"):
+        list(mkgrid.follow(["1 + x", mkgrid.Density(lambda x, y, z: 1 + x, 3)], n=8))
+    with pytest.raises(InputError, match="unknown option"):
+        list(mkgrid.follow(["1 + x"], n=8, bogus=1))
