@@ -75,15 +75,23 @@ component is zero everywhere.
 * ``.vtu``: VTK XML unstructured grid, binary, zlib-compressed.
 * ``.vtk``: legacy VTK 4.2, binary (read by old and new VTK/ParaView).
 * ``.xdmf`` (or ``.xmf``): XDMF 3 with the data inline as XML text, so no HDF5
-  file and no h5py are needed (meshio's own writer and reader import h5py even
-  for XML data, so both are driven here without it).
-* ``.msh``: Gmsh MSH 2.2 ASCII.  meshio writes the physical group of each
-  element only in 2.2 (its 4.1 writer drops them without an ``$Entities``
-  section), and scikit-fem (which reads through meshio) takes named
-  boundaries from 2.2 physical groups.
+  file and no h5py are needed.  (meshio 5.3's own XDMF writer and reader
+  import h5py even for XML data, so :func:`save_mesh` and :func:`read_mesh`
+  drive them without it; plain ``meshio.read`` of these files needs h5py.)
+* ``.msh``: Gmsh MSH 2.2 ASCII, read by meshio and by scikit-fem
+  (``MeshTri.load`` etc., which read through meshio and name
+  ``mesh.boundaries`` and ``mesh.subdomains`` after the physical groups).
+  MSH 4.1 is not used: meshio's 4.1 writer drops the physical groups unless
+  it is given Gmsh's geometric entities.  The file holds the points, the
+  cells, the physical and geometrical tags with their names, and the point
+  data (``$NodeData``), but **no other cell data**: meshio 5.3 (and so
+  scikit-fem) fails to read ``$ElementData`` of a file with more than one
+  cell block.  :func:`read_mesh` rebuilds ``cell_data["boundary"]`` from the
+  physical groups.
 
 Only ``.msh`` keeps ``field_data`` (the group names); the other formats keep
-the integer tags as cell data, named by :data:`BOUNDARY_TAGS`.
+the integer tags as cell data, named by :data:`BOUNDARY_TAGS` and
+:data:`DOMAIN`.
 """
 
 from __future__ import annotations
@@ -99,7 +107,8 @@ from meshio.xdmf import main as _xdmf
 from .errors import InputError
 from .io import atomic_path
 
-__all__ = ["grid_mesh", "save_mesh", "read_mesh", "BOUNDARY_TAGS", "SIDES", "FORMATS", "CELL_TYPES", "DIAGONALS"]
+__all__ = ["grid_mesh", "save_mesh", "read_mesh", "BOUNDARY_TAGS", "SIDES", "DOMAIN", "FORMATS", "CELL_TYPES",
+           "DIAGONALS"]
 
 log = logging.getLogger(__name__)
 
@@ -238,7 +247,7 @@ def _fields(data, shape, what, npts_name):
         if name in _RESERVED:
             raise InputError(f"{what} name {name!r} is reserved for the boundary tags")
         a = np.asarray(value)
-        if a.shape[:len(shape)] != tuple(shape) or a.dtype.kind not in "biuf":
+        if a.shape[:len(shape)] != tuple(shape) or a.dtype.kind not in "iuf":
             raise InputError(f"{what}[{name!r}] must be a numeric array shaped {tuple(shape)} (+ components) "
                              f"({npts_name}), got {a.dtype} shape {a.shape}")
         out[name] = a.reshape((-1,) + a.shape[len(shape):])
@@ -296,8 +305,10 @@ def grid_mesh(vertices, *, cells: str | None = None, diagonal: str = "shorter", 
     pdata = _fields(point_data, shape, "point_data", "one value per vertex")
     cdata = _fields(cell_data, cell_shape, "cell_data", "one value per cell")
     idx = np.arange(points.shape[0]).reshape(shape)
-    conn = {"quad": _quads, "hexahedron": _hexahedra, "tetra": _tetrahedra}.get(cells)
-    volume = _triangles(idx, points, diagonal) if cells == "triangle" else conn(idx)
+    if cells == "triangle":
+        volume = _triangles(idx, points, diagonal)
+    else:
+        volume = {"quad": _quads, "hexahedron": _hexahedra, "tetra": _tetrahedra}[cells](idx)
     m = len(volume) // int(np.prod(cell_shape))
     volume_owner = np.repeat(np.arange(int(np.prod(cell_shape))), m)
     domain_tag = 2 * d + 1
@@ -369,8 +380,12 @@ def _file_copy(mesh: meshio.Mesh, fmt: str) -> meshio.Mesh:
         # meshio's ASCII Gmsh writer prints data with repr(): NumPy 2 scalars would come out as "np.float64(0.5)",
         # Python numbers (object arrays) as "0.5", exactly
         point_data = {name: a.astype(object) for name, a in point_data.items()}
-        cell_data = {name: blocks if name in _GMSH_TAGS else [a.astype(object) for a in blocks]
-                     for name, blocks in cell_data.items()}
+        # meshio 5.3's MSH 2.2 reader (and so scikit-fem) fails on $ElementData when there are several cell blocks:
+        # only the tags go to the file
+        dropped = [name for name in cell_data if name not in _GMSH_TAGS]
+        if dropped:
+            log.info("MSH 2.2: cell data %s not written (the tags are)", ", ".join(dropped))
+        cell_data = {name: blocks for name, blocks in cell_data.items() if name in _GMSH_TAGS}
         for tag in _GMSH_TAGS:
             cell_data.setdefault(tag, [np.zeros(len(c), dtype=np.int32) for c in mesh.cells])
     return meshio.Mesh(_pad3(mesh.points).astype(float), [meshio.CellBlock(c.type, np.asarray(c.data))
@@ -401,6 +416,22 @@ def _format(path: Path, file_format, name: str = "path") -> str:
     return fmt
 
 
+def check_mesh_path(path, *, name: str = "--mesh") -> Path:
+    """Refuse, before any work, a mesh path with an unknown suffix, in a missing folder, or naming a folder.
+
+    Returns
+    -------
+    Path
+    """
+    path = Path(path)
+    _format(path, None, name)
+    if not path.parent.is_dir():
+        raise InputError(f"{name} {str(path)!r}: the folder {str(path.parent)!r} does not exist")
+    if path.is_dir():
+        raise InputError(f"{name} {str(path)!r} is a folder, not a file")
+    return path
+
+
 def save_mesh(mesh: meshio.Mesh, path, *, file_format: str | None = None) -> Path:
     """Write a mesh to a file, atomically, in the format its suffix names.
 
@@ -429,7 +460,8 @@ def save_mesh(mesh: meshio.Mesh, path, *, file_format: str | None = None) -> Pat
     Notes
     -----
     2-D points and 2-component fields are written with a zero third
-    component.  The file is written under a temporary name and renamed into
+    component.  ``.msh`` files hold no cell data besides the Gmsh tags (see
+    the module docstring).  The file is written under a temporary name and renamed into
     place (:func:`mkgrid.io.atomic_path`): on failure nothing is left behind
     and an existing file is kept.
     """
@@ -480,8 +512,9 @@ def read_mesh(path) -> meshio.Mesh:
     -------
     meshio.Mesh
         2-D meshes (no 3-D cells, third coordinate zero everywhere) with
-        2-column points; the integer tag ``boundary`` as int32 again where the
-        format stored it as floating point (Gmsh element data).
+        2-column points; arrays in native byte order; where the file has no
+        ``boundary`` cell data but Gmsh physical groups named like
+        :data:`SIDES` (``.msh``), ``cell_data["boundary"]`` rebuilt from them.
 
     Raises
     ------
@@ -496,7 +529,8 @@ def read_mesh(path) -> meshio.Mesh:
         if fmt == "xdmf":
             mesh = _XmlXdmfReader(str(path)).read()
         else:
-            mesh = meshio.read(path, file_format=fmt)
+            # the format's own reader: meshio.read prints a failed reader's error and exits the interpreter
+            mesh = {"vtu": meshio.vtu.read, "vtk": meshio.vtk.read, "gmsh": meshio.gmsh.read}[fmt](str(path))
     except MemoryError:
         raise
     except ModuleNotFoundError as exc:
@@ -504,8 +538,41 @@ def read_mesh(path) -> meshio.Mesh:
     except Exception as exc:
         msg = " ".join(str(exc).split()) or type(exc).__name__
         raise InputError(f"path {str(path)!r}: not a readable {fmt} file ({msg:.200})") from exc
-    if "boundary" in mesh.cell_data:
-        blocks = mesh.cell_data["boundary"]
-        if all(np.issubdtype(b.dtype, np.floating) and np.array_equal(b, np.round(b)) for b in blocks):
-            mesh.cell_data["boundary"] = [b.astype(np.int32) for b in blocks]
+    _native(mesh)
+    if "boundary" not in mesh.cell_data and "gmsh:physical" in mesh.cell_data and mesh.field_data:
+        _boundary_from_groups(mesh)
     return _strip_2d(mesh)
+
+
+def _native(mesh: meshio.Mesh) -> None:
+    """Arrays in native byte order (legacy VTK files are big-endian)."""
+    def fix(a):
+        a = np.asarray(a)
+        return a.astype(a.dtype.newbyteorder("=")) if a.dtype.byteorder not in ("=", "|") else a
+
+    mesh.points = fix(mesh.points)
+    for k, c in enumerate(mesh.cells):
+        mesh.cells[k] = meshio.CellBlock(c.type, fix(c.data))
+    for name in list(mesh.point_data):
+        mesh.point_data[name] = fix(mesh.point_data[name])
+    for name in list(mesh.cell_data):
+        mesh.cell_data[name] = [fix(a) for a in mesh.cell_data[name]]
+
+
+def _boundary_from_groups(mesh: meshio.Mesh) -> None:
+    """``cell_data["boundary"]`` from the Gmsh physical groups named like :data:`SIDES` (others: 0)."""
+    side = {}
+    for name, (tag, dim) in ((n, np.ravel(v)[:2]) for n, v in mesh.field_data.items() if np.size(v) >= 2):
+        if name in BOUNDARY_TAGS:
+            side[(int(tag), int(dim))] = BOUNDARY_TAGS[name]
+    if not side:
+        return
+    out = []
+    for block, phys in zip(mesh.cells, mesh.cell_data["gmsh:physical"]):
+        phys = np.asarray(phys)
+        b = np.zeros(len(phys), dtype=np.int32)
+        for (tag, dim), value in side.items():
+            if dim == _DIM.get(block.type, -1):
+                b[phys == tag] = value
+        out.append(b)
+    mesh.cell_data["boundary"] = out

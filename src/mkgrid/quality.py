@@ -146,39 +146,57 @@ def _skewness(theta_min, theta_max, ideal: float):
     return np.maximum((theta_max - ideal) / (180.0 - ideal), (ideal - theta_min) / ideal)
 
 
-def _box_kernel(P: np.ndarray, orientation: float | np.ndarray = 1.0):
-    """Corner angles, corner determinants and edge lengths of quads/hexahedra.
+def _box_kernel(P: np.ndarray, orientation: float = 1.0):
+    """Corner-angle extremes, inversion and aspect ratio of quads/hexahedra.
 
     Parameters
     ----------
     P : ndarray, shape ``(M, 2**d, d)``
         Corners in VTK order.
-    orientation : float or ndarray of shape ``(M,)``
+    orientation : float
         +1 or -1: the orientation counted as positive.
 
     Returns
     -------
-    angles : ndarray, shape ``(M, 4)`` (quads) or ``(M, 24)`` (hexahedra)
-    dets : ndarray, shape ``(M, 2**d)``
-        Corner Jacobian determinants times ``orientation``.
-    edges : ndarray, shape ``(M, d 2**(d-1))``
+    tmin, tmax : ndarray, shape ``(M,)``
+        Smallest and largest corner (face-corner) angle, degrees; angles at
+        corners of negative determinant are ``360 - theta``.
+    inverted : ndarray of bool, shape ``(M,)``
+        Some corner determinant (times ``orientation``) is not positive.
+    aspect : ndarray, shape ``(M,)``
+        Longest over shortest edge.
     """
     d = P.shape[-1]
     nb, sg = _NB[d], _SG[d]
-    F = P[:, nb, :] - P[:, :, None, :]                       # (M, corner, k, coordinate)
-    E = F * sg[None, :, :, None]
-    dets = _det(np.swapaxes(E, -1, -2)) * np.reshape(orientation, (-1, 1))
-    angles = np.concatenate([_angle(F[:, :, a], F[:, :, b]) for a, b in _PAIRS[d]], axis=1)
-    flip = np.tile(dets < 0, (1, len(_PAIRS[d])))
-    angles = np.where(flip, 360.0 - angles, angles)
-    lower = np.array([[b[k] == 0 for k in range(d)] for b in _VTK_BITS[d]])   # (corner, k): edge counted once
-    edges = np.linalg.norm(F, axis=-1)[:, lower]
-    return angles, dets, edges
-
-
-def _aspect(edges: np.ndarray) -> np.ndarray:
+    Q = np.ascontiguousarray(np.moveaxis(P, -1, 0))           # (coordinate, M, corner)
+    G = [Q[:, :, nb[:, k]] - Q for k in range(d)]             # edge from each corner along axis k
+    E = [G[k] * sg[:, k] for k in range(d)]                    # ... oriented along +x_k
+    if d == 2:
+        det = E[0][0] * E[1][1] - E[0][1] * E[1][0]
+    else:
+        det = (E[0][0] * (E[1][1] * E[2][2] - E[1][2] * E[2][1]) - E[0][1] * (E[1][0] * E[2][2] - E[1][2] * E[2][0])
+               + E[0][2] * (E[1][0] * E[2][1] - E[1][1] * E[2][0]))
+    det = det * orientation
+    reflex = det < 0
+    tmin = tmax = None
+    for a, b in _PAIRS[d]:
+        u, v = G[a], G[b]
+        dot = np.sum(u * v, axis=0)
+        if d == 2:
+            cross = np.abs(u[0] * v[1] - u[1] * v[0])
+        else:
+            cross = np.sqrt((u[1] * v[2] - u[2] * v[1]) ** 2 + (u[2] * v[0] - u[0] * v[2]) ** 2
+                            + (u[0] * v[1] - u[1] * v[0]) ** 2)
+        theta = np.degrees(np.arctan2(cross, dot))
+        theta = np.where(reflex, 360.0 - theta, theta)
+        lo, hi = theta.min(axis=1), theta.max(axis=1)
+        tmin = lo if tmin is None else np.minimum(tmin, lo)
+        tmax = hi if tmax is None else np.maximum(tmax, hi)
+    lower = np.array(_VTK_BITS[d]) == 0                       # (corner, k): each edge once, from its lower end
+    edges = np.concatenate([np.sqrt(np.sum(G[k] ** 2, axis=0))[:, lower[:, k]] for k in range(d)], axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
-        return edges.max(axis=1) / edges.min(axis=1)
+        aspect = edges.max(axis=1) / edges.min(axis=1)
+    return tmin, tmax, np.any(det <= 0, axis=1), aspect
 
 
 def _gauss_measure(P: np.ndarray) -> np.ndarray:
@@ -296,11 +314,11 @@ def grid_quality(vertices) -> CellQuality:
     step = max(1, _CHUNK // row)
     out = {k: [] for k in ("min", "max", "aspect", "inverted")}
     for i0 in range(0, cells[0], step):
-        angles, dets, edges = _box_kernel(_grid_corners(v, i0, min(i0 + step, cells[0])))
-        out["min"].append(angles.min(axis=1))
-        out["max"].append(angles.max(axis=1))
-        out["aspect"].append(_aspect(edges))
-        out["inverted"].append(np.any(dets <= 0, axis=1))
+        tmin, tmax, inverted, aspect = _box_kernel(_grid_corners(v, i0, min(i0 + step, cells[0])))
+        out["min"].append(tmin)
+        out["max"].append(tmax)
+        out["aspect"].append(aspect)
+        out["inverted"].append(inverted)
     tmin, tmax, aspect, inverted = (np.concatenate(out[k]).reshape(cells) for k in ("min", "max", "aspect", "inverted"))
     skew = _skewness(tmin, tmax, 90.0)
     return CellQuality(
@@ -336,6 +354,8 @@ def _measured(points, cells) -> tuple[np.ndarray, list[tuple[str, np.ndarray]], 
     p = np.asarray(points, dtype=float)
     if p.ndim != 2 or p.shape[1] not in (2, 3):
         raise InputError(f"points must be shaped (n, 2) or (n, 3), got shape {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise InputError(f"points contain {int(np.sum(~np.isfinite(p)))} non-finite values")
     blocks = [(t, c) for t, c in _blocks(cells) if t in ELEMENT_TYPES]
     if not blocks:
         raise InputError(f"cells hold no {', '.join(ELEMENT_TYPES)} cells")
@@ -386,12 +406,12 @@ def _tetra_dihedral(P: np.ndarray) -> np.ndarray:
     return np.stack([180.0 - _angle(normals[k], normals[l]) for k in range(4) for l in range(k + 1, 4)], axis=1)
 
 
-def _element_angles(t: str, P: np.ndarray, orientation: float) -> np.ndarray:
-    if t == "triangle":
-        return _triangle_angles(P)
-    if t == "tetra":
-        return _tetra_dihedral(P)
-    return _box_kernel(P, orientation)[0]
+def _element_angles(t: str, P: np.ndarray, orientation: float) -> tuple[np.ndarray, np.ndarray]:
+    """Smallest and largest angle of each element (see the module docstring for which angles)."""
+    if t in ("quad", "hexahedron"):
+        return _box_kernel(P, orientation)[:2]
+    angles = _triangle_angles(P) if t == "triangle" else _tetra_dihedral(P)
+    return angles.min(axis=1), angles.max(axis=1)
 
 
 def _batches(conn: np.ndarray):
@@ -441,8 +461,14 @@ def measure_spread(measures, weights=None) -> float:
         ``inf`` when some weighted measure is not positive, ``nan`` for no
         elements or non-finite values.
     """
-    m = np.asarray(measures, dtype=float).ravel()
-    wm = m if weights is None else m * np.broadcast_to(np.asarray(weights, dtype=float), np.shape(measures)).ravel()
+    m = np.asarray(measures, dtype=float)
+    if weights is None:
+        wm = m.ravel()
+    else:
+        w = np.asarray(weights, dtype=float)
+        if w.shape != m.shape and w.ndim != 0:
+            raise InputError(f"weights must be shaped like the measures, {m.shape}, got shape {w.shape}")
+        wm = (m * w).ravel()
     if wm.size == 0 or not np.all(np.isfinite(wm)):
         return math.nan
     lo = float(wm.min())
@@ -545,8 +571,7 @@ def element_quality(points, cells, weights=None) -> ElementQuality:
     tmin, tmax, skew = [], [], []
     for t, c in blocks:
         for b in _batches(c):
-            angles = _element_angles(t, p[b], s)
-            lo, hi = angles.min(axis=1), angles.max(axis=1)
+            lo, hi = _element_angles(t, p[b], s)
             tmin.append(lo)
             tmax.append(hi)
             skew.append(_skewness(lo, hi, _IDEAL[t]))

@@ -299,7 +299,7 @@ def _result(grid: Grid, method: str, opts, unit: Density, out, backend, coarse_h
                                              f"could be solved for an error estimate")
         warnings.warn(f"the grid does not resolve the density: {what}; use a larger n or smooth the density",
                       UnderResolvedWarning, stacklevel=stacklevel)
-    if quality is not None and np.all(np.isfinite(st.vertices)):
+    if quality is not None and not diagnostics.tangled_cells:  # a tangled grid has its own status
         from ..quality import warn_if_poor
 
         warn_if_poor(quality, stacklevel=stacklevel)

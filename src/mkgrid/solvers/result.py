@@ -124,7 +124,7 @@ class GridResult:
 
         ``cells``: ``"quad"`` (2-D default) or ``"triangle"``, ``"hexahedron"``
         (3-D default) or ``"tetra"``.  Point data: ``density`` (:math:`\\rho'`
-        at the moved vertices) and ``potential``; cell data: ``jacobian``,
+        at the moved vertices), ``potential`` and ``displacement``; cell data: ``jacobian``,
         ``target_jacobian`` and the cells' ``min_angle``; boundary sides tagged.
         """
         from ..meshes import grid_mesh
@@ -135,7 +135,8 @@ class GridResult:
         if self.quality is not None:
             cell_data["min_angle"] = self.quality.cell_min_angle
         return grid_mesh(self.vertices, cells=cells, diagonal=diagonal,
-                         point_data={"density": rho, "potential": self.potential}, cell_data=cell_data)
+                         point_data={"density": rho, "potential": self.potential,
+                                     "displacement": self.vertices - self.grid.points}, cell_data=cell_data)
 
     def save_mesh(self, path, cells: str | None = None, diagonal: str = "shorter"):
         """Write :meth:`to_meshio` to ``path``, the format from its suffix (:func:`mkgrid.meshes.save_mesh`)."""
