@@ -1,4 +1,4 @@
-"""Command line: ``mkgrid solve`` and ``mkgrid reproduce``.
+"""Command line: ``mkgrid solve``, ``mkgrid move`` and ``mkgrid reproduce``.
 
 Exit codes
 ----------
@@ -9,7 +9,8 @@ Exit codes
      (:func:`mkgrid.resources.check_memory`), an unusable ``--out``, or output
      files that could not be written (a full disk)
 2    a command-line usage error
-3    reserved for refused outputs
+3    a refused output: ``mkgrid move`` would invert elements (nothing is
+     written; ``--allow-inverted`` writes it anyway)
 4    ``max_iterations``: the iteration limit was reached
 5    ``stagnated``: the residual stopped decreasing
 6    ``diverged``: the residual grew without bound or became NaN
@@ -42,7 +43,7 @@ import warnings
 from contextlib import contextmanager
 from pathlib import Path
 
-from .errors import InputError
+from .errors import InputError, RefusedOutputError
 
 __all__ = ["main", "run", "build_parser"]
 
@@ -113,7 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
     common.add_argument("-v", "--verbose", action="store_true", help="log progress to stderr")
     p = _Parser(prog=PROG, description="Adaptive grids by Monge-Kantorovich optimal transport (Gu 2017).")
     p.add_argument("--version", action="version", version=f"{PROG} {__version__}")
-    sub = p.add_subparsers(dest="command", metavar="{solve,reproduce}", parser_class=_Parser)
+    sub = p.add_subparsers(dest="command", metavar="{solve,move,reproduce}", parser_class=_Parser)
 
     s = sub.add_parser("solve", parents=[common], help="generate a grid and write its files",
                        description="Generate the grid of a thesis example or of a density expression; "
@@ -148,6 +149,25 @@ def build_parser() -> argparse.ArgumentParser:
                    help="output folder (default ./mkgrid-out)")
     s.add_argument("--no-plots", action="store_true", help="do not write the PNG pictures")
     s.add_argument("--quiet", action="store_true", help="print nothing on success")
+
+    m = sub.add_parser("move", parents=[common], help="move the points of a mesh file through the map",
+                       description="Solve for the map of a density on the mesh's box and move every point of the "
+                                   "mesh through it (triangles, quads, tetrahedra, hexahedra; connectivity and "
+                                   "data kept, points on a side stay on it).")
+    m.add_argument("mesh", type=Path, metavar="MESH", help="the mesh file (.vtu, .vtk, .xdmf, .msh)")
+    m.add_argument("--density", metavar="EXPR", help="density rho' as an expression in x, y (, z)")
+    m.add_argument("--density-file", type=Path, metavar="FILE", help="density samples (.npy, .npz, images)")
+    m.add_argument("--key", metavar="NAME", help="with --density-file: the array of an .npz file")
+    m.add_argument("--floor", type=float, metavar="F", help="with --density-file: the smallest density value")
+    m.add_argument("--smooth", type=float, metavar="S", help="with --density-file: Gaussian smoothing, sample cells")
+    m.add_argument("--out", type=Path, required=True, metavar="OUT", help="the moved mesh file (format from suffix)")
+    m.add_argument("--n", type=_cells_arg, metavar="N|NX,NY[,NZ]", help="cells of the computational grid "
+                   "(default: from the mesh's number of points)")
+    m.add_argument("--box", type=_box_arg, metavar="X0,X1,Y0,Y1[,Z0,Z1]",
+                   help="the box (default: the mesh's bounding box)")
+    m.add_argument("--allow-inverted", action="store_true", help="write the moved mesh even with inverted elements")
+    m.add_argument("--report", type=Path, metavar="FILE", help="also write the quality report as JSON")
+    m.add_argument("--quiet", action="store_true", help="print nothing on success")
 
     r = sub.add_parser("reproduce", parents=[common], help="run a thesis table (Tables 4.1-4.6)",
                        description="Solve a thesis example for several N; print thesis and our numbers "
@@ -342,6 +362,54 @@ def _solve(args) -> int:
     return result.exit_code
 
 
+def _move_density(args):
+    if (args.density is None) == (args.density_file is None):
+        raise InputError("mkgrid move needs one density: --density EXPR or --density-file FILE")
+    for name, value in (("--floor", args.floor), ("--key", args.key), ("--smooth", args.smooth)):
+        if value is not None and args.density_file is None:
+            raise InputError(f"{name} needs --density-file FILE")
+    if args.density is not None:
+        return args.density, f"density {args.density!r}"
+    from .sources import load_density_file
+
+    options = {k: v for k, v in (("key", args.key), ("floor", args.floor), ("smooth", args.smooth)) if v is not None}
+    return load_density_file(args.density_file, box=args.box, **options), f"density file {str(args.density_file)!r}"
+
+
+def _move(args) -> int:
+    import json
+
+    from .io import json_safe
+    from .meshes import check_mesh_path
+    from .move import move_mesh
+
+    density, label = _move_density(args)
+    check_mesh_path(args.out, name="--out")
+    if args.report is not None and not args.report.parent.is_dir():
+        raise InputError(f"--report {str(args.report)!r}: the folder {str(args.report.parent)!r} does not exist")
+    moved = move_mesh(args.mesh, density, n=args.n, box=args.box, allow_inverted=args.allow_inverted)
+    _check_signals()
+    g = moved.grid_result
+    if moved.refused:
+        raise RefusedOutputError(f"moving {str(args.mesh)!r} inverts {moved.inverted} of {moved.after.cells} "
+                                 f"elements (smallest angle after {moved.after.min_angle:.3g} degrees); nothing "
+                                 f"written: use a smoother density or --allow-inverted")
+    moved.save(args.out)
+    if args.report is not None:
+        _write_text(args.report, json.dumps(json_safe(moved.report()), indent=2) + "\n")
+    if not args.quiet:
+        b, a = moved.before, moved.after
+        print(f"{PROG}: moved {str(args.mesh)!r} ({len(moved.mesh.points)} points, {a.cells} elements) by the map "
+              f"of {label} on cells {'x'.join(str(c) for c in g.cells)}: {g.status}")
+        print(f"  smallest angle: {b.min_angle:.3g} -> {a.min_angle:.3g} degrees   inverted: {moved.inverted}   "
+              f"spread of rho'*volume: {b.spread:.3g} -> {a.spread:.3g}")
+        print(f"  wrote {args.out}" + (f", {args.report}" if args.report is not None else ""))
+    if not g.converged:
+        print(f"{PROG}: warning: the map did not converge, status {g.status} (exit {g.exit_code}): "
+              f"{' '.join(str(g.message).split())}", file=sys.stderr)
+    return g.exit_code
+
+
 def _write_text(path: Path, text: str) -> None:
     from .io import atomic_path
 
@@ -505,10 +573,13 @@ def _run_command(args) -> int:
     with _logging_to_stderr(args.verbose), warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            code = _solve(args) if args.command == "solve" else _reproduce(args)
+            code = {"solve": _solve, "move": _move, "reproduce": _reproduce}[args.command](args)
         except InputError as e:
             print(f"{PROG}: error: {' '.join(str(e).split())}", file=sys.stderr)
             return 1
+        except RefusedOutputError as e:
+            print(f"{PROG}: refused: {' '.join(str(e).split())}", file=sys.stderr)
+            return 3
     for w in caught:
         print(f"{PROG}: warning: {' '.join(str(w.message).split())}", file=sys.stderr)
     return code

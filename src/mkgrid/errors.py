@@ -1,6 +1,7 @@
 """Exceptions and warnings raised by mkgrid."""
 
-__all__ = ["InputError", "MassQuadratureWarning", "ConvergenceWarning", "UnderResolvedWarning", "PoorQualityWarning"]
+__all__ = ["InputError", "MassQuadratureWarning", "ConvergenceWarning", "UnderResolvedWarning", "PoorQualityWarning",
+           "RefusedOutputError"]
 
 
 class InputError(ValueError):
@@ -21,3 +22,7 @@ class UnderResolvedWarning(UserWarning):
 
 class PoorQualityWarning(UserWarning):
     """The grid is valid (untangled, inside the box) but has cells of poor shape (an angle below 5 degrees)."""
+
+
+class RefusedOutputError(Exception):
+    """An output that would be wrong is refused (a moved mesh with inverted elements); the CLI exits with 3."""
