@@ -22,7 +22,6 @@ from __future__ import annotations
 import logging
 import math
 import numbers
-from itertools import product
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +41,11 @@ __all__ = [
     "IMAGE_SMOOTH",
     "ARRAY_SUFFIXES",
     "IMAGE_SUFFIXES",
+    "UNDERSHOOT",
+    "default_floor",
+    "samples_resolution",
+    "scattered_to_lattice",
+    "smooth_lattice",
 ]
 
 log = logging.getLogger(__name__)
@@ -49,11 +53,14 @@ log = logging.getLogger(__name__)
 #: default floor of :func:`from_image`, in grey levels scaled to [0, 1] (see docs/data-in.md)
 IMAGE_FLOOR = 0.05
 #: default Gaussian smoothing of :func:`from_image`, as a fraction of the image's longer side (see docs/data-in.md)
-IMAGE_SMOOTH = 1.0 / 256.0
+IMAGE_SMOOTH = 1.0 / 64.0
 #: suffixes read by :func:`load_array_file` as NumPy arrays
 ARRAY_SUFFIXES = (".npy", ".npz")
 #: suffixes read by :func:`load_array_file` as images (Pillow)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
+
+#: without ``floor=``, how far below the least sample the interpolant may go (a fraction of it)
+UNDERSHOOT = 0.05
 
 _CHUNK = 1 << 16  # points per evaluation chunk (keeps the work arrays in cache)
 
@@ -114,11 +121,11 @@ class _Axis:
         inner = np.unique(t[k:n + 1])
         self.inner = inner
         h = float(np.min(np.diff(inner)))
-        cells = int(round((hi - lo) / h))
-        lattice = lo + (hi - lo) * np.arange(cells + 1) / cells
-        on = np.abs((inner - lo) / (hi - lo) * cells - np.round((inner - lo) / (hi - lo) * cells)) < 1e-9
-        self.lattice = bool(np.all(on)) and cells <= 1 << 22
+        cells = int(round((hi - lo) / h)) if (hi - lo) / h < 1 << 22 else 0
+        position = (inner - lo) / (hi - lo) * cells
+        self.lattice = cells > 0 and bool(np.all(np.abs(position - np.round(position)) < 1e-9))
         if self.lattice:
+            lattice = lo + (hi - lo) * np.arange(cells + 1) / cells
             self.cells = cells
             self.scale = cells / (hi - lo)
             mid = 0.5 * (lattice[:-1] + lattice[1:])
@@ -289,6 +296,9 @@ class TensorSpline:
 
     def _coords(self, coords) -> tuple[list[np.ndarray], tuple[int, ...], list[np.ndarray | None]]:
         """Flattened coordinate arrays clamped into the box, their shape, and per axis where they were outside."""
+        if len(coords) != self.dim:
+            raise InputError(f"a {self.dim}-D density from samples was evaluated with {len(coords)} coordinate "
+                             f"arrays; it needs {self.dim} ({', '.join('xyz'[:self.dim])})")
         arrays = np.broadcast_arrays(*[np.asarray(c, dtype=float) for c in coords])
         shape = arrays[0].shape
         flat, outside = [], []
@@ -417,7 +427,7 @@ def _check_floor(floor) -> float | None:
 
 def _check_smooth(smooth, dim: int, name: str = "smooth") -> tuple[float, ...]:
     """A Gaussian sigma per axis (a number or one per axis), each finite and >= 0."""
-    items = smooth if isinstance(smooth, (list, tuple, np.ndarray)) else [smooth]
+    items = list(smooth) if isinstance(smooth, (list, tuple, np.ndarray)) and np.ndim(smooth) == 1 else [smooth]
     if len(items) not in (1, dim):
         raise InputError(f"{name} must be one number or one per axis ({dim}), got {smooth!r}")
     out = []
@@ -457,19 +467,33 @@ def smooth_lattice(values: np.ndarray, sigma) -> np.ndarray:
     return gaussian_filter(values, sigma=sigma, mode="mirror")
 
 
-def _positive_spline(values: np.ndarray, box, floor: float) -> tuple[TensorSpline, int, float]:
-    """The interpolant of ``values`` with its B-spline coefficients raised to ``floor``.
+def default_floor(values: np.ndarray, coefficients: np.ndarray) -> float:
+    """The floor of :func:`from_array` without ``floor=``: ``max(min(c), (1 - UNDERSHOOT) * min(values))``.
 
-    Returns the spline, the number of raised coefficients and the largest raise.
+    Where the interpolant's least coefficient is within :data:`UNDERSHOOT` of
+    the least sample (resolved, smooth data) no coefficient is raised and the
+    spline interpolates everywhere; where it undershoots more (jumps, spikes)
+    the coefficients are raised to 95 % of the least sample.
+    """
+    return max(float(coefficients.min()), (1.0 - UNDERSHOOT) * float(values.min()))
+
+
+def _positive_spline(values: np.ndarray, box, floor: float | None) -> tuple[TensorSpline, float, int, float]:
+    """The interpolant of ``values`` with its B-spline coefficients raised to ``floor`` (default
+    :func:`default_floor`).
+
+    Returns the spline, the floor, the number of raised coefficients and the largest raise.
     """
     spline = TensorSpline.interpolate(values, box)
     c = spline.coefficients
+    if floor is None:
+        floor = default_floor(values, c)
     low = c < floor
     raised = int(low.sum())
     most = float(np.max(floor - c[low])) if raised else 0.0
     if raised:
         spline = TensorSpline(spline.knots, spline.degrees, np.maximum(c, floor), spline.box)
-    return spline, raised, most
+    return spline, floor, raised, most
 
 
 # -- public sources -------------------------------------------------------------------------------------------
@@ -488,9 +512,12 @@ def from_array(values, *, box=None, floor=None, smooth: float = 0.0, name: str |
     box : sequence of (low, high), optional
         The box the lattice spans (default: the unit square or cube).
     floor : float, optional
-        The least value of the density.  Samples may then be anything finite
-        (those below the floor are clipped to it).  Default: the least sample
-        (after smoothing), and every sample must be > 0.
+        The least value of the density, > 0.  Samples may then be anything
+        finite (those below the floor are clipped to it).  Default
+        (:func:`default_floor`): every sample must be > 0, and the floor is
+        the least B-spline coefficient of the interpolant when that is within
+        :data:`UNDERSHOOT` (5 %) of the least sample (then nothing is
+        raised), else 95 % of the least sample.
     smooth : float or sequence of float
         Gaussian :math:`\sigma` in sample cells, per axis or one for all
         (``scipy.ndimage.gaussian_filter``, ``mode="mirror"``); 0 (default)
@@ -523,7 +550,9 @@ def from_array(values, *, box=None, floor=None, smooth: float = 0.0, name: str |
     .. math:: s(x) \ge \min_j c_j \ge \text{floor} \quad\text{on the box.}
 
     Where no coefficient was raised :math:`s` interpolates the samples
-    (fourth-order accurate for smooth data, :math:`C^2` for cubics).  The
+    (fourth-order accurate for smooth data, :math:`C^2` for cubics); the
+    default floor raises none for resolved smooth data, and otherwise keeps
+    :math:`s \ge 0.95 \min v`.  The
     mass is :math:`\int s = \sum_j c_j \prod_k \int B_{j_k}` exactly, the
     gradient that of the spline.  Points outside the box are clamped onto it.
     """
@@ -539,9 +568,7 @@ def from_array(values, *, box=None, floor=None, smooth: float = 0.0, name: str |
             raise InputError(f"values has {_count(int(bad.sum()), 'sample')} <= 0 (first at index {first}: "
                              f"{float(arr[first])!r}); a density must be positive: give floor=... to clip them")
     arr = smooth_lattice(arr, sigma)
-    if floor is None:
-        floor = float(arr.min())
-    spline, raised, most = _positive_spline(arr, box, floor)
+    spline, floor, raised, most = _positive_spline(arr, box, floor)
     if raised:
         log.debug("from_array: %d of %d B-spline coefficients raised to the floor %.6g (by at most %.3g)",
                   raised, spline.coefficients.size, floor, most)
@@ -625,8 +652,8 @@ def from_image(path, *, invert: bool = False, floor=IMAGE_FLOOR, smooth=None, bo
         20 times less dense than white.  ``None``: every pixel must be > 0.
     smooth : float or None
         Gaussian :math:`\sigma` in pixels; default (``None``)
-        :data:`IMAGE_SMOOTH` times the longer side (1 pixel at 256 pixels,
-        4 at 1024): the same picture gives the same density at any
+        :data:`IMAGE_SMOOTH` = 1/64 of the longer side (4 pixels at 256, 16
+        at 1024): the same picture gives the same density at any
         resolution.
     box : sequence of (low, high), optional
         Default: the unit square, whatever the image's aspect ratio.
