@@ -91,6 +91,8 @@ def main(argv=None):
             rows.append(dict(example=k, n=n, method=method, report=r, thesis=thesis))
             print(f"example {k} n={n:5d} {method:7s} {r['wall_time_s']:9.3f} s  it={r['iterations']:3d} "
                   f"err={r['error']:.3e} conv={r['converged']}", flush=True)
+        if args.full:
+            header["extra"] = run_extra(args.timeout)
         args.json.write_text(json.dumps({"command": command, "header": header, "rows": rows}, indent=1))
     text = render(rows, command, header)
     plot_scaling(rows, HERE / "scaling.png")
@@ -98,6 +100,37 @@ def main(argv=None):
         args.write.write_text(text)
     else:
         print(text)
+
+
+def run_extra(timeout: float) -> dict:
+    """benchmarks/follow.py (following a moving density; the map on 10^6 points) in its own process."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(HERE.parent / "src") + os.pathsep + env.get("PYTHONPATH", "")
+    out = subprocess.run([sys.executable, str(HERE / "follow.py")], capture_output=True, text=True,
+                         timeout=timeout, env=env)
+    if out.returncode != 0:
+        raise RuntimeError(f"benchmarks/follow.py: {out.stderr.strip().splitlines()[-1]}")
+    return json.loads(out.stdout)
+
+
+def render_extra(extra: dict) -> list:
+    f, m = extra["follow"], extra["map"]
+    return [
+        "", "## Following a moving density (issue 7), `benchmarks/follow.py`", "",
+        f"{f['frames']} frames of a moving Gaussian bump (contrast 6) at {f['n']}², in one process after a warm-up "
+        f"solve: {f['frames']} cold `mkgrid.solve` calls against one `mkgrid.follow` over the same densities "
+        f"(every frame with its error estimate).", "",
+        "| cold ms/frame | follow ms/frame | ratio | target | fine-grid iterations ms/frame | outside them ms/frame "
+        "| of which mass ms | iterations cold / follow | all converged | max vertex difference |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+        f"| {f['cold_ms_per_frame']:.1f} | {f['follow_ms_per_frame']:.1f} | {f['ratio']:.2f} | ≤ 0.33 | "
+        f"{f['fine_iterations_ms_per_frame']:.1f} | {f['outside_fine_ms_per_frame']:.1f} (target ≤ 5) | "
+        f"{f['normalisation_ms_per_frame']:.1f} | {f['cold_iterations']:.2f} / {f['follow_iterations']:.2f} | "
+        f"{f['all_converged']} | {f['max_vertex_difference']:.1e} |",
+        "", "## The map as an object (issue 8)", "",
+        f"`result.map` and `result.inverse_map` of Example 1 at {m['n']}² on {m['points']:,} random points: "
+        f"{m['map_s']:.3f} s and {m['inverse_s']:.3f} s; max |inverse(map(x)) − x| = {m['max_round_trip']:.1e}.",
+    ]
 
 
 def render(rows, command, header) -> str:
@@ -152,6 +185,8 @@ def render(rows, command, header) -> str:
             same = f"{e:.3g}" == f"{e_ref:.3g}" or abs(e - e_ref) <= 5e-4 * abs(e_ref)
             lines.append(f"| {k} | {n} | {e:.6e} | {e_ref:.6e} | {abs(e - e_ref) / e_ref:.1e} | "
                          f"{'yes' if same else 'no'} |")
+    if header.get("extra"):
+        lines += render_extra(header["extra"])
     lines += ["", "![time against vertices](benchmarks/scaling.png)", ""]
     for k, dim in ((1, 2), (4, 3)):
         pts = sorted(((n + 1) ** dim, r["wall_time_s"]) for (e, n, m), r in by.items() if e == k and m == "newton")
