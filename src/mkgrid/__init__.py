@@ -9,13 +9,34 @@ Quick use::
 """
 
 from .density import Density
-from .errors import ConvergenceWarning, InputError, MassQuadratureWarning
+from .errors import (
+    ConvergenceWarning,
+    FoldedMapWarning,
+    InputError,
+    MassQuadratureWarning,
+    PoorQualityWarning,
+    RefusedOutputError,
+    UnderResolvedWarning,
+)
 from .examples import EXAMPLES, exact_map, example
 from .grid import Grid
+from .move import move_mesh
 from .solvers import EXIT_CODES, METHODS, GridResult, NewtonOptions, Status, ThesisOptions, follow, solve
 
 __version__ = "0.1.0"
 
+#: submodules loaded on first use (``mkgrid.monitors.arc_length`` after ``import mkgrid``)
+_LAZY = ("monitors", "sources", "mapping", "meshes", "quality", "io", "plot")
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        return importlib.import_module(f".{name}", __name__)
+    raise AttributeError(f"module 'mkgrid' has no attribute {name!r}")
+
 __all__ = ["solve", "follow", "GridResult", "NewtonOptions", "ThesisOptions", "METHODS", "Status", "EXIT_CODES",
            "Density", "Grid", "example", "EXAMPLES", "exact_map", "InputError", "MassQuadratureWarning",
-           "ConvergenceWarning"]
+           "ConvergenceWarning", "UnderResolvedWarning", "PoorQualityWarning", "FoldedMapWarning",
+           "RefusedOutputError", "move_mesh", "monitors"]

@@ -1,7 +1,7 @@
 """Exceptions and warnings raised by mkgrid."""
 
 __all__ = ["InputError", "MassQuadratureWarning", "ConvergenceWarning", "UnderResolvedWarning", "PoorQualityWarning",
-           "RefusedOutputError"]
+           "RefusedOutputError", "FoldedMapWarning"]
 
 
 class InputError(ValueError):
@@ -26,3 +26,7 @@ class PoorQualityWarning(UserWarning):
 
 class RefusedOutputError(Exception):
     """An output that would be wrong is refused (a moved mesh with inverted elements); the CLI exits with 3."""
+
+
+class FoldedMapWarning(UserWarning):
+    """The interpolated map is not one-to-one: its Jacobian determinant is not positive on the whole box."""
