@@ -43,7 +43,10 @@ def test_sums_of_gaussians_converge_untangled_inside_the_box(bumps):
     V = r.vertices
     assert np.all((V >= -1e-12) & (V <= 1 + 1e-12))
     assert _corners_positive(V)
-    assert r.estimated_error is not None and 0 <= r.estimated_error < 1 / 32
+    # every such grid has an estimate, and is flagged where it exceeds a quarter cell (contrast 100 near a face
+    # can reach a cell at n = 32: bumps=[(47, 0.125, 0.5, 0.03125)] * 2 gives 1.004 cells, also before issue 8)
+    assert r.estimated_error is not None and r.estimated_error >= 0
+    assert r.under_resolved == (r.estimated_error > 0.25 / 32)
 
 
 @settings(**_SETTINGS)
