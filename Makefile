@@ -19,7 +19,7 @@ run: setup
 	$(BIN)/mkgrid solve --example 1 --n 80 --out $(OUT)
 
 lint: setup
-	$(BIN)/ruff check src tests benchmarks docs/scripts
+	$(BIN)/ruff check src tests benchmarks docs/scripts examples
 
 test: setup lint
 	$(BIN)/python -m pytest -q
