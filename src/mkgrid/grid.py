@@ -61,6 +61,11 @@ def as_box(box, dim: int | None = None, *, name: str = "box") -> tuple[tuple[flo
     return pairs
 
 
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
 def _is_int(n) -> bool:
     return isinstance(n, (int, np.integer)) and not isinstance(n, bool)
 
@@ -142,30 +147,32 @@ class Grid:
         """Whether every axis has the same number of cells and the same length (square or cubic cells)."""
         return len(set(self.cells)) == 1 and len({hi - lo for lo, hi in self.box}) == 1
 
-    @property
+    @cached_property
     def lower(self) -> np.ndarray:
-        return np.array([lo for lo, _ in self.box])
+        """Lower corner of the box (read-only)."""
+        return _frozen(np.array([lo for lo, _ in self.box]))
 
-    @property
+    @cached_property
     def upper(self) -> np.ndarray:
-        return np.array([hi for _, hi in self.box])
+        """Upper corner of the box (read-only)."""
+        return _frozen(np.array([hi for _, hi in self.box]))
 
-    @property
+    @cached_property
     def lengths(self) -> np.ndarray:
-        """Side lengths :math:`L_k = b_k - a_k`."""
-        return self.upper - self.lower
+        """Side lengths :math:`L_k = b_k - a_k` (read-only)."""
+        return _frozen(self.upper - self.lower)
 
     @property
     def volume(self) -> float:
         """Volume (area) of the box."""
         return float(np.prod(self.lengths))
 
-    @property
+    @cached_property
     def spacing(self) -> np.ndarray:
-        """Cell widths :math:`h_k = L_k / N_k`, one per axis."""
-        return self.lengths / np.array(self.cells)
+        """Cell widths :math:`h_k = L_k / N_k`, one per axis (read-only)."""
+        return _frozen(self.lengths / np.array(self.cells))
 
-    @property
+    @cached_property
     def cell_size(self) -> float:
         """The largest cell width (the ``h`` of error bounds and of "a fraction of a cell")."""
         return float(np.max(self.spacing))
@@ -201,14 +208,14 @@ class Grid:
 
     @cached_property
     def points(self) -> np.ndarray:
-        """Vertex positions, shaped ``grid.shape + (d,)``."""
-        return np.stack(np.meshgrid(*self.coordinates, indexing="ij"), axis=-1)
+        """Vertex positions, shaped ``grid.shape + (d,)`` (read-only)."""
+        return _frozen(np.stack(np.meshgrid(*self.coordinates, indexing="ij"), axis=-1))
 
     @cached_property
     def cell_centres(self) -> np.ndarray:
-        """Cell-centre positions, shaped ``cells + (d,)``."""
+        """Cell-centre positions, shaped ``cells + (d,)`` (read-only)."""
         c = [0.5 * (x[1:] + x[:-1]) for x in self.coordinates]
-        return np.stack(np.meshgrid(*c, indexing="ij"), axis=-1)
+        return _frozen(np.stack(np.meshgrid(*c, indexing="ij"), axis=-1))
 
     def boundary_normal_mask(self, k: int) -> np.ndarray:
         """Boolean vertex mask of the faces whose normal is axis ``k``."""

@@ -125,8 +125,9 @@ def _shifted(vp: np.ndarray, off) -> np.ndarray:
 
 def as_spacing(h, dim: int) -> np.ndarray:
     """Per-axis spacing from a number (square cells) or a sequence (one width per axis)."""
-    hs = np.broadcast_to(np.asarray(h, dtype=float), (dim,))
-    return hs
+    if isinstance(h, np.ndarray) and h.shape == (dim,) and h.dtype == float:
+        return h
+    return np.broadcast_to(np.asarray(h, dtype=float), (dim,))
 
 
 def second_differences(v: np.ndarray, h):
