@@ -86,6 +86,13 @@ def test_small_angles_warn_but_keep_the_status():
     assert len(poor) == 1 and f"{r.quality.min_angle:.2g}" in str(poor[0].message)
 
 
+def test_cli_mesh_file_inside_a_new_out_folder(tmp_path, capsys):
+    out = tmp_path / "new"
+    code = main(["solve", "--density", "1 + x", "--n", "8", "--out", str(out), "--no-plots", "--quiet",
+                 "--mesh", str(out / "grid.vtu")])
+    assert code == 0 and read_mesh(out / "grid.vtu").points.shape == (81, 2)
+
+
 def test_cli_mesh_files(tmp_path, capsys):
     out = tmp_path / "o"
     code = main(["solve", "--density", "1 + x", "--n", "8", "--out", str(out), "--no-plots",

@@ -343,10 +343,10 @@ def _solve(args) -> int:
     density, label, dim = _density_of(args)
     options = {k: v for k, v in (("tol", args.tol), ("maxiter", args.maxiter), ("stopping", args.stopping))
                if v is not None}
-    if args.mesh:
-        _check_mesh_paths(args.mesh)
     created = _prepare_out(args.out)
     try:
+        if args.mesh:  # after --out exists: a mesh may go into it
+            _check_mesh_paths(args.mesh)
         result = solve(density, n=args.n, dim=dim, box=args.box, method=args.method, **options)
         _check_signals()
         files = _write(result, args.out, plots=not args.no_plots)
