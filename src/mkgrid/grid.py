@@ -33,7 +33,7 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["Grid", "as_box", "axis_scales", "reflect_into_box", "refine_cubic", "UNIT"]
+__all__ = ["Grid", "as_box", "axis_scales", "check_vertices", "reflect_into_box", "refine_cubic", "UNIT"]
 
 #: the unit interval, the default extent of every axis
 UNIT = (0.0, 1.0)
@@ -278,6 +278,19 @@ class Grid:
         if self.is_unit:
             return reflect_into_box(points)
         return self.from_unit(reflect_into_box(self.to_unit(points)))
+
+
+def check_vertices(vertices) -> np.ndarray:
+    """A vertex array shaped ``(N1+1, N2+1, 2)`` or ``(N1+1, N2+1, N3+1, 3)``, finite, as floats; else an
+    :class:`InputError` naming the shape or how many values are not finite."""
+    v = np.asarray(vertices, dtype=float)
+    if v.ndim not in (3, 4) or v.shape[-1] != v.ndim - 1:
+        raise InputError(f"vertices must be shaped (N1+1, N2+1, 2) or (N1+1, N2+1, N3+1, 3), got shape {v.shape}")
+    if min(v.shape[:-1]) < 2:
+        raise InputError(f"vertices must have at least 2 vertices along every axis, got shape {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise InputError(f"vertices contain {int(np.sum(~np.isfinite(v)))} non-finite values")
+    return v
 
 
 def axis_scales(spacing) -> np.ndarray:

@@ -105,6 +105,7 @@ import numpy as np
 from meshio.xdmf import main as _xdmf
 
 from .errors import InputError
+from .grid import check_vertices
 from .io import atomic_path
 
 __all__ = ["grid_mesh", "save_mesh", "read_mesh", "BOUNDARY_TAGS", "SIDES", "DOMAIN", "FORMATS", "CELL_TYPES",
@@ -138,15 +139,6 @@ def _suffixes() -> str:
 # -- building ---------------------------------------------------------------------------------------------------------
 
 
-def _check_vertices(vertices) -> np.ndarray:
-    v = np.asarray(vertices, dtype=float)
-    if v.ndim not in (3, 4) or v.shape[-1] != v.ndim - 1:
-        raise InputError(f"vertices must be shaped (N1+1, N2+1, 2) or (N1+1, N2+1, N3+1, 3), got shape {v.shape}")
-    if min(v.shape[:-1]) < 2:
-        raise InputError(f"vertices must have at least 2 vertices along every axis, got shape {v.shape}")
-    if not np.all(np.isfinite(v)):
-        raise InputError(f"vertices contain {int(np.sum(~np.isfinite(v)))} non-finite values")
-    return v
 
 
 def _corner(idx: np.ndarray, bits) -> np.ndarray:
@@ -290,7 +282,7 @@ def grid_mesh(vertices, *, cells: str | None = None, diagonal: str = "shorter", 
         For a vertex array of the wrong shape, an unknown ``cells`` or
         ``diagonal``, or fields of the wrong shape or a reserved name.
     """
-    v = _check_vertices(vertices)
+    v = check_vertices(vertices)
     d = v.shape[-1]
     if cells is None:
         cells = CELL_TYPES[d][0]

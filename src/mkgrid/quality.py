@@ -86,6 +86,7 @@ from itertools import product
 import numpy as np
 
 from .errors import InputError, PoorQualityWarning
+from .grid import check_vertices
 
 __all__ = ["CellQuality", "ElementQuality", "grid_quality", "element_quality", "inverted_count", "measure_spread",
            "signed_measures", "warn_if_poor", "SMALL_ANGLE", "ELEMENT_TYPES"]
@@ -216,15 +217,6 @@ def _gauss_measure(P: np.ndarray) -> np.ndarray:
     return total / 2**d
 
 
-def _check_vertices(vertices) -> np.ndarray:
-    v = np.asarray(vertices, dtype=float)
-    if v.ndim not in (3, 4) or v.shape[-1] != v.ndim - 1:
-        raise InputError(f"vertices must be shaped (N1+1, N2+1, 2) or (N1+1, N2+1, N3+1, 3), got shape {v.shape}")
-    if min(v.shape[:-1]) < 2:
-        raise InputError(f"vertices must have at least 2 vertices along every axis, got shape {v.shape}")
-    if not np.all(np.isfinite(v)):
-        raise InputError(f"vertices contain {int(np.sum(~np.isfinite(v)))} non-finite values")
-    return v
 
 
 def _grid_corners(v: np.ndarray, i0: int, i1: int) -> np.ndarray:
@@ -308,7 +300,7 @@ def grid_quality(vertices) -> CellQuality:
     reported as :math:`360 - \\theta` (above 180).  Cells are processed in
     batches, so memory stays bounded on large 3-D grids.
     """
-    v = _check_vertices(vertices)
+    v = check_vertices(vertices)
     cells = tuple(s - 1 for s in v.shape[:-1])
     row = math.prod(cells[1:])
     step = max(1, _CHUNK // row)
