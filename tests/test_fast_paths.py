@@ -14,7 +14,7 @@ from mkgrid.stencils import apply_operator, operator_coefficients, pattern
 
 # only the compiled kernels need numba; the other fast paths are tested without it
 needs_numba = pytest.mark.skipif(importlib.util.find_spec("numba") is None,
-                                 reason="numba is not installed (pip install 'mkgrid[fast]')")
+                                 reason="numba is not installed (pip install numba)")
 
 
 def _random_inputs(rng, n, d, spread):

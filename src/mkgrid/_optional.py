@@ -8,8 +8,9 @@ from functools import cache
 
 __all__ = ["available", "require"]
 
-#: optional module -> the extra of ``pip install mkgrid[...]`` that provides it
-EXTRAS = {"numba": "fast", "skfem": "fem"}
+#: optional module -> the extra of ``pip install mkgrid[...]`` that provides it (numba is a dependency, needed
+#: only on interpreters where it cannot be installed: it is then named directly)
+EXTRAS = {"skfem": "fem"}
 
 
 @cache
@@ -23,5 +24,5 @@ def require(module: str):
     try:
         return importlib.import_module(module)
     except ImportError as exc:
-        extra = EXTRAS.get(module, module)
-        raise ImportError(f"{module} is needed for this feature: pip install 'mkgrid[{extra}]'") from exc
+        how = f"pip install 'mkgrid[{EXTRAS[module]}]'" if module in EXTRAS else f"pip install {module}"
+        raise ImportError(f"{module} is needed for this feature: {how}") from exc
