@@ -307,3 +307,18 @@ def test_cli_box_bounds_checked(tmp_path, capsys):
     code = main(["solve", "--density", "1", "--box", "0,1,1,1", "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert code == 1 and "upper bound must exceed the lower" in err and err.count("\n") == 1
+
+
+def test_coarse_to_fine_semi_coarsens_once_an_axis_runs_out():
+    g = Grid((128, 8), 2, ((0, 16), (0, 1)))
+    chain = [g.cells]
+    while (g := g.coarsened()) is not None:
+        chain.append(g.cells)
+    assert chain == [(128, 8), (64, 8), (32, 8), (16, 8), (8, 8)]
+    assert Grid((64, 32), 2).coarsened().cells == (32, 16)
+    assert Grid((15, 8), 2).coarsened() is None
+    density = "1 + 5*exp(-((x-6)**2 + (y-0.5)**2)/0.05)"
+    nested = mkgrid.solve(density, n=(128, 8), box=((0, 16), (0, 1)), tol=1e-10)
+    direct = mkgrid.solve(density, n=(128, 8), box=((0, 16), (0, 1)), tol=1e-10, nested=False)
+    assert nested.converged and direct.converged and nested.coarse_history
+    assert np.abs(nested.vertices - direct.vertices).max() < 1e-6

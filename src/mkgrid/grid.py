@@ -253,15 +253,16 @@ class Grid:
         return tuple(k for k, c in enumerate(self.cells) if c % 2 == 0 and c >= minimum)
 
     def coarsened(self) -> Grid | None:
-        """The grid with every axis halved, or ``None`` unless every axis is coarsenable.
+        """The next coarser grid of coarse-to-fine solves, or ``None`` when no axis can be halved.
 
-        Coarse-to-fine solves stop here: halving only some axes would change
-        the cells' shape from one level to the next.
+        Every coarsenable axis (:meth:`coarsenable_axes`: even, at least 16
+        cells) is halved; once an axis runs out the others go on alone
+        (semi-coarsening: the stencils and controls handle unequal cells).
         """
         axes = self.coarsenable_axes()
-        if len(axes) != self.dim:
+        if not axes:
             return None
-        return self.with_cells(tuple(c // 2 for c in self.cells))
+        return self.with_cells(tuple(c // 2 if k in axes else c for k, c in enumerate(self.cells)))
 
     # -- unit coordinates ---------------------------------------------------
 

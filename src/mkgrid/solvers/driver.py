@@ -87,7 +87,8 @@ def _nested_solve(grid: Grid, density: Density, opts, timer: Timer, coarse_histo
         levels.append((g, out))
         if below:
             coarse_history.extend(out.history)
-            v = refine_cubic(out.state.v) if out.converged else np.zeros(grids[i + 1].shape)
+            halved = tuple(k for k, (c, f) in enumerate(zip(g.cells, grids[i + 1].cells)) if f != c)
+            v = refine_cubic(out.state.v, axes=halved) if out.converged else np.zeros(grids[i + 1].shape)
     return out, backend, levels
 
 
