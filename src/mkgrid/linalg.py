@@ -10,8 +10,12 @@ and counts its work in ``backend.stats``.  Two backends ship:
 * :class:`DirectSolver` -- sparse LU (SuperLU), the reference;
 * :class:`MultigridSolver` -- BiCGSTAB preconditioned by one geometric
   V-cycle on the vertex grid (multilinear prolongation, Galerkin coarse
-  operators :math:`P^T A P`, symmetric Gauss-Seidel smoothing from PyAMG,
-  sparse LU on the coarsest grid).  Each level halves the axes whose cell
+  operators :math:`P^T A P`, one forward Gauss-Seidel sweep before and one
+  backward sweep after the coarse correction, sparse LU on the coarsest grid).
+  The hierarchy is built with PyAMG; the cycle runs compiled
+  (:mod:`mkgrid._vcycle`, the same arithmetic in one numba call: 3.3x faster
+  per cycle at 65², 1.5x at 1025² and 81³) where numba is installed, in PyAMG
+  otherwise.  Each level halves the axes whose cell
   count is even (and stays at least ``coarsest``) and whose cells are not
   already twice as wide as the narrowest: semi-coarsening, so that unequal
   counts and flat cells coarsen towards square cells first.  Without any
@@ -144,6 +148,13 @@ def coarsening_levels(cells, spacing, coarsest: int = 4) -> list[tuple[tuple[int
         out.append((tuple(cells), axes))
 
 
+def _compiled_vcycle_available() -> bool:
+    """Whether :class:`MultigridSolver` runs its V-cycle compiled: where numba is installed."""
+    from ._optional import available
+
+    return available("numba")
+
+
 @dataclass
 class MultigridSolver:
     """BiCGSTAB with a geometric multigrid V-cycle preconditioner.
@@ -175,6 +186,7 @@ class MultigridSolver:
     _last_iterations: float = field(default=float("inf"), repr=False)
 
     def _hierarchy(self, A):
+        """PyAMG's hierarchy for ``A`` and whether it is the geometric one (else classical AMG)."""
         import pyamg
         from pyamg.multilevel import MultilevelSolver
         from pyamg.relaxation.smoothing import change_smoothers
@@ -183,7 +195,7 @@ class MultigridSolver:
         spacing = self.spacing if self.spacing is not None else (1.0,) * len(cells)
         sequence = coarsening_levels(cells, spacing, self.coarsest)
         if not sequence:
-            return pyamg.ruge_stuben_solver(sp.csr_matrix(A), max_coarse=500)
+            return pyamg.ruge_stuben_solver(sp.csr_matrix(A), max_coarse=500), False
         levels = []
         Ak = sp.csr_matrix(A)
         for coarse, axes in sequence:
@@ -199,7 +211,7 @@ class MultigridSolver:
         ml = MultilevelSolver(levels, coarse_solver="splu")
         # one forward sweep before, one backward sweep after: a symmetric cycle
         change_smoothers(ml, ("gauss_seidel", {"sweep": "forward"}), ("gauss_seidel", {"sweep": "backward"}))
-        return ml
+        return ml, True
 
     def setup(self, matrix):
         """Prepare solves with ``matrix``.
@@ -253,7 +265,26 @@ class MultigridSolver:
         return solve
 
     def _rebuild(self, A):
-        self._preconditioner = self._hierarchy(A).aspreconditioner(cycle="V")
+        """A fresh V-cycle for ``A``: compiled (:mod:`mkgrid._vcycle`) where numba is installed, else PyAMG's.
+
+        Both apply the same arithmetic (the compiled one only sums the coarsest
+        triangular solves in another order); PyAMG's cycle adds its Python
+        overhead per level: 0.77 ms per cycle at 65^2 vertices against 0.23 ms
+        compiled (``benchmarks/vcycle.py``).
+        The classical AMG fallback always runs in PyAMG (its smoothers and coarse
+        solver are PyAMG's defaults, which the compiled cycle does not mirror).
+        """
+        ml, geometric = self._hierarchy(A)
+        self._preconditioner = None
+        if geometric and _compiled_vcycle_available():
+            from ._vcycle import CompiledVCycle
+
+            try:
+                self._preconditioner = CompiledVCycle.from_multilevel(ml)
+            except ValueError as exc:  # an empty column on the coarsest grid, which PyAMG's splu handles
+                log.debug("compiled V-cycle not used: %s", exc)
+        if self._preconditioner is None:
+            self._preconditioner = ml.aspreconditioner(cycle="V")
         self._built_iterations = float("inf")
         self.stats.setups += 1
 

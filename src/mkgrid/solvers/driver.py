@@ -264,8 +264,10 @@ def _startup() -> float:
     preload()
     if available("numba"):
         from .._kernels import warm_up
+        from .._vcycle import warm_up as warm_up_vcycle
 
         warm_up()
+        warm_up_vcycle()
     return time.perf_counter() - t0
 
 
