@@ -335,3 +335,12 @@ def test_pattern_nnz_and_corner_merging(dim, n):
     K0 = pat.assemble(coef)
     assert np.array_equal(K0.diagonal(), np.arange(g.size) + 1.0)
     assert np.array_equal(K0.data[pat.diagonal], np.arange(g.size) + 1.0)
+
+
+@pytest.mark.parametrize("shape", [(2, 2), (5, 7), (4, 6, 5), (2, 3, 2)])
+def test_reflect_pad_equals_numpy_pad(shape):
+    """The hand-written ghost layer is NumPy's even reflection (edges and corners included)."""
+    from mkgrid.stencils import reflect_pad
+
+    v = np.random.default_rng(1).normal(size=shape)
+    assert np.array_equal(reflect_pad(v), np.pad(v, 1, mode="reflect"))

@@ -52,7 +52,7 @@ from itertools import product
 import numpy as np
 
 from .grid import Grid, reflect_into_box
-from .stencils import hessian
+from .stencils import hessian, reflect_pad
 
 __all__ = ["DualCellAverage", "DualCellDensity", "central_hessian", "extended_density", "extended_gradient"]
 
@@ -224,7 +224,7 @@ class DualCellAverage:
     def _screened(self, rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Flat indices of the vertices where the Gauss mean is computed, and their delta0."""
         d = rho.ndim
-        pad = np.pad(rho, 1, mode="reflect")
+        pad = reflect_pad(rho)
         second = np.zeros(rho.shape)
         normal = np.zeros(rho.shape)
         for k in range(d):

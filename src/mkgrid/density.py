@@ -24,6 +24,7 @@ import logging
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -60,8 +61,16 @@ def _panel_edges(panels: int, breakpoints: Sequence[float], grading: float = 0.2
     return np.array(sorted(edges))
 
 
-def _nodes(edges: np.ndarray, order: int):
+@lru_cache(maxsize=8)
+def _gauss_legendre(order: int) -> tuple[np.ndarray, np.ndarray]:
     t, w = np.polynomial.legendre.leggauss(order)
+    t.setflags(write=False)
+    w.setflags(write=False)
+    return t, w
+
+
+def _nodes(edges: np.ndarray, order: int):
+    t, w = _gauss_legendre(order)
     a, b = edges[:-1, None], edges[1:, None]
     x = (0.5 * (b - a) * t + 0.5 * (a + b)).ravel()
     wx = (0.5 * (b - a) * w).ravel()

@@ -114,7 +114,17 @@ def _pair_slot(dim: int, p: int, which: int) -> int:
 
 def reflect_pad(v: np.ndarray) -> np.ndarray:
     """Pad a vertex field by one ghost layer, reflected evenly across each face."""
-    return np.pad(v, 1, mode="reflect")
+    # by hand: np.pad's generic machinery costs ~0.1 ms a call, more than the copy on small grids
+    d = v.ndim
+    out = np.empty(tuple(n + 2 for n in v.shape), dtype=v.dtype)
+    out[(slice(1, -1),) * d] = v
+    for k in range(d):
+        inner = [slice(None)] * d
+        for ghost, mirror in ((0, 2), (-1, -3)):
+            dst, src = list(inner), list(inner)
+            dst[k], src[k] = ghost, mirror
+            out[tuple(dst)] = out[tuple(src)]
+    return out
 
 
 def _shifted(vp: np.ndarray, off) -> np.ndarray:
