@@ -110,7 +110,13 @@ def run_extra(timeout: float) -> dict:
                          timeout=timeout, env=env)
     if out.returncode != 0:
         raise RuntimeError(f"benchmarks/follow.py: {out.stderr.strip().splitlines()[-1]}")
-    return json.loads(out.stdout)
+    extra = json.loads(out.stdout)
+    cycle = subprocess.run([sys.executable, str(HERE / "vcycle.py")], capture_output=True, text=True,
+                           timeout=timeout, env=env)
+    if cycle.returncode != 0:
+        raise RuntimeError(f"benchmarks/vcycle.py: {cycle.stderr.strip().splitlines()[-1]}")
+    extra["vcycle"] = cycle.stdout
+    return extra
 
 
 def render_extra(extra: dict) -> list:
@@ -130,7 +136,10 @@ def render_extra(extra: dict) -> list:
         "", "## The map as an object (issue 8)", "",
         f"`result.map` and `result.inverse_map` of Example 1 at {m['n']}² on {m['points']:,} random points: "
         f"{m['map_s']:.3f} s and {m['inverse_s']:.3f} s; max |inverse(map(x)) − x| = {m['max_round_trip']:.1e}.",
-    ]
+    ] + ([] if "vcycle" not in extra else [
+        "", "## The compiled V-cycle against PyAMG's, `benchmarks/vcycle.py`", "",
+        "Both built from the same PyAMG hierarchy, on the first Newton matrix of each case, side by side in one "
+        "process.", "", "```", extra["vcycle"].rstrip(), "```"])
 
 
 def render(rows, command, header) -> str:
