@@ -359,4 +359,5 @@ def warm_up() -> None:
     g = Grid(8, 2)
     A = np.broadcast_to(np.eye(2) / 2, g.shape + (2, 2))
     K = pattern(g).assemble(operator_coefficients(A, g.spacing)) + 1e-3 * sp.identity(g.size, format="csr")
-    MultigridSolver(g.cells, 2).setup(K)(np.ones(g.size), rtol=1e-6)
+    ml, _ = MultigridSolver(g.cells, 2)._hierarchy(K)
+    CompiledVCycle.from_multilevel(ml).matvec(np.ones(g.size))
