@@ -115,3 +115,15 @@ def test_cli_bad_mesh_paths_are_refused_before_solving(tmp_path, capsys, name, m
     err = capsys.readouterr().err
     assert code == 1 and message in err and err.count("\n") == 1
     assert not out.exists()
+
+
+def test_a_grid_that_left_the_box_defines_no_map(boxed):
+    from dataclasses import replace
+
+    v = boxed.vertices.copy()
+    v[3, 3, 1] = 1.5  # a vertex outside [0, 2] x [0, 1]
+    bad = replace(boxed, vertices=v, status=mkgrid.Status.LEFT_BOX,
+                  diagnostics=replace(boxed.diagnostics, outside_vertices=1))
+    with pytest.raises(ValueError, match=r"this result \(left_box\) has 1 vertices outside the box"):
+        bad.map(np.array([[0.5, 0.5]]))
+    assert np.allclose(boxed.map(boxed.grid.points), boxed.vertices, atol=1e-12)

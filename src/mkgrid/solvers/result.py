@@ -108,6 +108,10 @@ class GridResult:
         """The map :math:`x \\mapsto x' = \\nabla u(x)` between the vertices (:class:`mkgrid.mapping.GridMap`)."""
         from ..mapping import GridMap
 
+        outside = self.diagnostics.outside_vertices
+        if outside or not np.all(np.isfinite(self.vertices)):
+            raise ValueError(f"this result ({self.status}) has {outside} vertices outside the box or not finite: its "
+                             f"grid defines no map of the box (a larger n or a smoother density may help)")
         return GridMap(self.grid, self.vertices)
 
     def map(self, points) -> np.ndarray:
