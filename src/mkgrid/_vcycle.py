@@ -35,6 +35,8 @@ Imported only when numba is installed.
 
 from __future__ import annotations
 
+from functools import cache
+
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -350,8 +352,10 @@ class CompiledVCycle(spla.LinearOperator):
         return vcycle(b, self._fine, self._ints, self._reals, self._table, self._nlev)
 
 
+@cache
 def warm_up() -> None:
-    """Load (or compile, the first time on a machine) the V-cycle kernels on a tiny problem."""
+    """Load (or compile, the first time on a machine) the V-cycle kernels on a tiny problem, once per process
+    (it builds a small PyAMG hierarchy: 1.5 ms that need not repeat at every solve's start-up)."""
     from .grid import Grid
     from .linalg import MultigridSolver
     from .stencils import operator_coefficients, pattern
