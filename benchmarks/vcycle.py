@@ -14,34 +14,19 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import os
-import platform
 import time
-from pathlib import Path
 
 import numpy as np
 import scipy.sparse.linalg as spla
 
-from mkgrid._vcycle import CompiledVCycle
+from mkgrid._vcycle import CompiledVCycle, warm_up
 from mkgrid.examples import example
 from mkgrid.grid import Grid
 from mkgrid.linalg import MultigridSolver
 from mkgrid.solvers.problem import Problem
+from run import machine  # benchmarks/run.py: one description of the machine
 
 CASES = [(1, 64), (1, 256), (1, 1024), (4, 40), (4, 80)]
-
-
-def machine() -> str:
-    cpu = platform.processor() or "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    nproc = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return f"nproc {nproc}, {cpu}, Python {platform.python_version()}"
 
 
 def best(fn, repeats: int, budget: float = 0.2) -> float:
@@ -103,8 +88,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     print(f"# mkgrid V-cycle benchmark, {dt.datetime.now().isoformat(timespec='seconds')}")
     print(f"# {machine()}")
-    # compile (or load from numba's cache) before anything is timed
-    CompiledVCycle.from_multilevel(MultigridSolver(8, 2)._hierarchy(_laplacian(9))[0]) @ np.ones(81)
+    warm_up()  # compile (or load from numba's cache) before anything is timed
     head = (f"{'vertices':>12} {'lev':>3} {'matvec':>9} {'cycle PyAMG':>11} {'cycle numba':>11} {'x':>6} "
             f"{'solve PyAMG':>11} {'solve numba':>11} {'x':>5} {'its':>7} {'V diff':>8} {'hier.':>7} {'pack':>7}")
     print(head)
@@ -120,13 +104,6 @@ def main(argv=None):
     print("# times in ms, best of", args.repeats, "; its = BiCGSTAB iterations (PyAMG/numba) to rtol 1e-8;",
           "V diff = max|M_numba b - M_pyamg b| / max|M_pyamg b|; hier. = PyAMG hierarchy build (best of 3),",
           "pack = the compiled cycle's set-up from it (best of 3)")
-
-
-def _laplacian(m: int):
-    import scipy.sparse as sp
-
-    T = sp.diags([-np.ones(m - 1), 2.1 * np.ones(m), -np.ones(m - 1)], [-1, 0, 1])
-    return sp.kronsum(T, T, format="csr")
 
 
 def _ms(t: float, width: int = 9) -> str:
