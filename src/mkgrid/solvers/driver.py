@@ -218,9 +218,7 @@ def solve(density=1, *, n=80, dim: int | None = None, box=None, method: str = "n
         v0 = u0 - grid.quadratic()
     dens = _bind(density, grid)
     t_start = _startup()
-    t0 = time.perf_counter()
-    unit = dens.normalized()
-    t_norm = time.perf_counter() - t0
+    unit, t_norm = _normalised(dens)
     timer = Timer()
     coarse_history: list = []
     t0 = time.perf_counter()
@@ -256,6 +254,13 @@ def _bind(density, grid: Grid) -> Density:
     # a sample finer than the grid: vertices, cell centres, edge and face midpoints
     dens.validate_lattice(grid.cells)
     return dens
+
+
+def _normalised(dens: Density) -> tuple[Density, float]:
+    """The density scaled to mean one over its box, and the seconds the mass took."""
+    t0 = time.perf_counter()
+    unit = dens.normalized()
+    return unit, time.perf_counter() - t0
 
 
 def _startup() -> float:

@@ -43,7 +43,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..linalg import make_linear_solver
-from .driver import _bind, _estimate_tol, _nested_solve, _result, _setup, _solve_level, _startup
+from .driver import _bind, _estimate_tol, _nested_solve, _normalised, _result, _setup, _solve_level, _startup
 from .estimate import estimate_error
 from .problem import Timer
 from .result import GridResult
@@ -119,9 +119,7 @@ def follow(densities: Iterable, *, n=80, dim: int | None = None, box=None, metho
             dens = _bind(density, grid)
         except InputError as exc:
             raise InputError(f"frame {index}: {exc}") from None
-        t0 = time.perf_counter()
-        unit = dens.normalized()
-        t_norm = time.perf_counter() - t0
+        unit, t_norm = _normalised(dens)
         timer = Timer()
         coarse_history: list = []
         t0 = time.perf_counter()
