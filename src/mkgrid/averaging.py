@@ -79,14 +79,10 @@ def _all_inside(points: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> boo
                for k in range(points.shape[-1]))
 
 
-def _reflect(points: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
-    return lower + (upper - lower) * reflect_into_box((points - lower) / (upper - lower))
-
-
 def extended_density(density, points: np.ndarray) -> np.ndarray:
     """ρ′ at ``points`` (shape ``(..., d)``), extended outside the density's box by even reflection."""
     lower, upper = _bounds(density)
-    return density(points if _all_inside(points, lower, upper) else _reflect(points, lower, upper))
+    return density(points if _all_inside(points, lower, upper) else reflect_into_box(points, lower, upper))
 
 
 def extended_gradient(density, points: np.ndarray, step) -> np.ndarray:
@@ -101,7 +97,7 @@ def extended_gradient(density, points: np.ndarray, step) -> np.ndarray:
     if _all_inside(points, lower, upper):
         inside, sign = points, 1.0
     else:
-        inside = _reflect(points, lower, upper)
+        inside = reflect_into_box(points, lower, upper)
         # the reflection across a face flips the normal derivative; points on the box (faces included) keep theirs
         in_box = (points >= lower) & (points <= upper)
         sign = np.where(in_box | (np.mod(np.floor((points - lower) / (upper - lower)), 2.0) == 0.0), 1.0, -1.0)

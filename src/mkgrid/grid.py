@@ -274,12 +274,6 @@ class Grid:
         """Affine map of unit-box points onto the physical box."""
         return self.lower + np.asarray(points, dtype=float) * self.lengths
 
-    def reflect(self, points: np.ndarray) -> np.ndarray:
-        """Fold points into the box by even reflection across its faces."""
-        if self.is_unit:
-            return reflect_into_box(points)
-        return self.from_unit(reflect_into_box(self.to_unit(points)))
-
 
 def check_vertices(vertices) -> np.ndarray:
     """A vertex array shaped ``(N1+1, N2+1, 2)`` or ``(N1+1, N2+1, N3+1, 3)``, finite, as floats; else an
@@ -302,8 +296,11 @@ def axis_scales(spacing) -> np.ndarray:
     return hs / np.exp(np.mean(np.log(hs)))
 
 
-def reflect_into_box(points: np.ndarray) -> np.ndarray:
-    """Fold points into ``[0, 1]**d`` by even reflection across the faces (the extension the Neumann condition uses)."""
+def reflect_into_box(points: np.ndarray, lower=None, upper=None) -> np.ndarray:
+    """Fold points into the box ``[lower, upper]`` (default ``[0, 1]**d``) by even reflection across its faces
+    (the extension the Neumann condition uses)."""
+    if lower is not None:
+        return lower + (upper - lower) * reflect_into_box((points - lower) / (upper - lower))
     x = np.mod(points, 2.0)
     return np.where(x > 1.0, 2.0 - x, x)
 
