@@ -117,10 +117,27 @@ def run_extra(timeout: float) -> dict:
     if cycle.returncode != 0:
         raise RuntimeError(f"benchmarks/vcycle.py: {cycle.stderr.strip().splitlines()[-1]}")
     extra["vcycle"] = cycle.stdout
+    extra["poisson"] = [run_poisson(n, dim, timeout) for n, dim in POISSON_SIZES]
     return extra
 
 
-def render_extra(extra: dict) -> list:
+#: the sizes of issue 11's yardstick (cells per axis, dimension): the targets' grids
+POISSON_SIZES = ((32, 2), (64, 2), (1024, 2), (80, 3), (128, 3))
+
+
+def run_poisson(n: int, dim: int, timeout: float) -> dict:
+    """benchmarks/poisson.py (PyAMG's Poisson solve and our linear-solve floor) for one size, in its own process."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(HERE.parent / "src") + os.pathsep + env.get("PYTHONPATH", "")
+    repeats = "3" if (n + 1) ** dim < 300_000 else "1"
+    out = subprocess.run([sys.executable, str(HERE / "poisson.py"), str(n), str(dim), "--repeats", repeats],
+                         capture_output=True, text=True, timeout=timeout, env=env)
+    if out.returncode != 0:
+        raise RuntimeError(f"benchmarks/poisson.py {n} {dim}: {out.stderr.strip().splitlines()[-1]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def render_extra(extra: dict, by: dict | None = None) -> list:
     f, m = extra["follow"], extra["map"]
     return [
         "", "## Following a moving density (issue 7), `benchmarks/follow.py`", "",
@@ -137,10 +154,44 @@ def render_extra(extra: dict) -> list:
         "", "## The map as an object (issue 8)", "",
         f"`result.map` and `result.inverse_map` of Example 1 at {m['n']}² on {m['points']:,} random points: "
         f"{m['map_s']:.3f} s and {m['inverse_s']:.3f} s; max |inverse(map(x)) − x| = {m['max_round_trip']:.1e}.",
-    ] + ([] if "vcycle" not in extra else [
+    ] + render_poisson(extra, by) + ([] if "vcycle" not in extra else [
         "", "## The compiled V-cycle against PyAMG's, `benchmarks/vcycle.py`", "",
         "Both built from the same PyAMG hierarchy, on the first Newton matrix of each case, side by side in one "
         "process.", "", "```", extra["vcycle"].rstrip(), "```"])
+
+
+#: issue 11: (label, example, n, at most this many PyAMG Poisson solves of the same vertex count)
+POISSON_TARGETS = [("Example 1, 1024²", 1, 1024, 0.5), ("Example 4, 80³", 4, 80, 0.5),
+                   ("Example 4, 128³", 4, 128, 0.5), ("Example 6, 80³", 6, 80, 1.0)]
+
+
+def render_poisson(extra: dict, by: dict | None = None) -> list:
+    """Issue 11's table: whole solves in units of one PyAMG Poisson solve, and our own linear-solve floor."""
+    if "poisson" not in extra:
+        return []
+    out = ["", "## Against one Poisson solve (issue 11), `benchmarks/poisson.py`", "",
+           "*PyAMG s*: the 5-/7-point Poisson matrix of the same vertex count solved by PyAMG smoothed "
+           "aggregation + CG to rtol 1e-8, set-up included (best of 3, or 1 above 3·10⁵ vertices). *floor s*: "
+           "one of our own linear solves of that size, set-up included (the first Newton matrix of the identity "
+           "map, same rtol and right-hand side): no whole solve can cost less.", "",
+           "| vertices | PyAMG s (its) | floor s (its) | floor / PyAMG |", "|---|---|---|---|"]
+    for p in extra["poisson"]:
+        a, f = p["pyamg"], p["floor"]
+        out.append(f"| {p['n'] + 1}^{p['dim']} | {a['seconds']:.3f} ({a['iterations']}) | "
+                   f"{f['seconds']:.3f} ({f['iterations']}) | {f['seconds'] / a['seconds']:.2f} |")
+    if by:
+        size = {(p["n"], p["dim"]): p for p in extra["poisson"]}
+        out += ["", "| run | whole solve s | PyAMG Poisson s | ratio | target | floor s | solve / floor | met |",
+                "|---|---|---|---|---|---|---|---|"]
+        for label, k, n, limit in POISSON_TARGETS:
+            r, p = by.get((k, n, "newton")), size.get((n, 2 if k <= 3 else 3))
+            if r is None or p is None:
+                continue
+            ratio = r["wall_time_s"] / p["pyamg"]["seconds"]
+            out.append(f"| {label} | {r['wall_time_s']:.3f} | {p['pyamg']['seconds']:.3f} | {ratio:.2f} | "
+                       f"≤ {limit} | {p['floor']['seconds']:.3f} | {r['wall_time_s'] / p['floor']['seconds']:.1f} "
+                       f"| {'yes' if ratio <= limit else 'no'} |")
+    return out
 
 
 def render(rows, command, header) -> str:
@@ -196,7 +247,7 @@ def render(rows, command, header) -> str:
             lines.append(f"| {k} | {n} | {e:.6e} | {e_ref:.6e} | {abs(e - e_ref) / e_ref:.1e} | "
                          f"{'yes' if same else 'no'} |")
     if header.get("extra"):
-        lines += render_extra(header["extra"])
+        lines += render_extra(header["extra"], by)
     lines += ["", "![time against vertices](benchmarks/scaling.png)", ""]
     for k, dim in ((1, 2), (4, 3)):
         pts = sorted(((n + 1) ** dim, r["wall_time_s"]) for (e, n, m), r in by.items() if e == k and m == "newton")

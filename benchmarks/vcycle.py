@@ -1,13 +1,20 @@
-"""Compiled V-cycle (:mod:`mkgrid._vcycle`) against PyAMG's ``aspreconditioner``, side by side in one process.
+"""The linear solver of the multigrid backend, old against new, side by side in one process.
 
-For the first Newton matrix (identity map, ``drift=True``, the multigrid shift
-1e-3) of Example 1 at 65^2, 257^2, 1025^2 vertices and of Example 4 at 41^3,
-81^3, both preconditioners are built from the same PyAMG hierarchy; the table
-gives the best time of one V-cycle, of one BiCGSTAB solve to rtol 1e-8 (the
-Newton right-hand side ``mean(mu) - mu``), the iteration counts and the largest
-difference between the two V-cycles' results.
+For the first Newton matrix (identity map, ``drift=True``, the multigrid shift 1e-3) of Example 1 at 257^2 and
+1025^2 vertices and of Example 4 at 41^3, 81^3 (and 129^3 with ``--full``):
 
-Run with ``python benchmarks/vcycle.py`` (``--quick`` skips the two largest grids).
+* **old**: the hierarchy of SciPy's Galerkin products (``MultigridSolver._galerkin_levels``) packed into the
+  compiled lexicographic cycle :class:`mkgrid._vcycle.CompiledVCycle` (equal to PyAMG's), SciPy's ``bicgstab``;
+* **new**: :class:`mkgrid._vcycle.StencilHierarchy` -- compiled Galerkin products, the multicolour Gauss-Seidel
+  cycle on all of numba's threads, the compiled BiCGSTAB (``MultigridSolver``'s default); also on one thread
+  (``parallel=False``) and with the lexicographic smoother (the old cycle's arithmetic).
+
+The table gives the set-up time, the time of one V-cycle, the BiCGSTAB iterations and the time of one solve to rtol
+1e-8 (the Newton right-hand side ``mean(mu) - mu``, set-up excluded), each the best of ``--repeats``; the solve
+speed-up is old against new.  Run with ``python benchmarks/vcycle.py`` (``--quick``: only 257^2 and 41^3).
+
+Timings on a machine whose other cores are busy mean little for the parallel columns: a parallel loop then waits
+for a descheduled thread (measured 10-50x slower); run it on an idle machine.
 """
 
 from __future__ import annotations
@@ -19,14 +26,16 @@ import time
 import numpy as np
 import scipy.sparse.linalg as spla
 
-from mkgrid._vcycle import CompiledVCycle, warm_up
+from mkgrid._vcycle import CompiledVCycle, StencilHierarchy, warm_up
 from mkgrid.examples import example
 from mkgrid.grid import Grid
 from mkgrid.linalg import MultigridSolver
 from mkgrid.solvers.problem import Problem
 from run import machine  # benchmarks/run.py: one description of the machine
 
-CASES = [(1, 64), (1, 256), (1, 1024), (4, 40), (4, 80)]
+CASES = [(1, 256), (1, 1024), (4, 40), (4, 80)]
+FULL = [(4, 128)]
+RTOL = 1e-8
 
 
 def best(fn, repeats: int, budget: float = 0.2) -> float:
@@ -45,16 +54,17 @@ def best(fn, repeats: int, budget: float = 0.2) -> float:
 
 
 def bicgstab(K, b, M):
+    """SciPy's BiCGSTAB to :data:`RTOL` with ``M``: ``(x, iterations, info)``."""
     count = [0]
 
     def cb(_):
         count[0] += 1
 
-    x, info = spla.bicgstab(K, b, rtol=1e-8, atol=0.0, maxiter=500, M=M, callback=cb)
+    x, info = spla.bicgstab(K, b, rtol=RTOL, atol=0.0, maxiter=500, M=M, callback=cb)
     return x, count[0], info
 
 
-def case(number: int, n: int, repeats: int):
+def newton_matrix(number: int, n: int):
     ex = example(number)
     grid = Grid(n, ex.dim)
     prob = Problem(grid, ex.density.normalized(), average=True)
@@ -62,52 +72,75 @@ def case(number: int, n: int, repeats: int):
     K = prob.matrix(st, drift=True, shift=1e-3).tocsr()
     K.sort_indices()
     b = -(st.value - st.value.mean()).ravel()
+    return grid, K, b
+
+
+def case(number: int, n: int, repeats: int) -> dict:
+    grid, K, b = newton_matrix(number, n)
     mg = MultigridSolver(grid.cells, grid.dim, tuple(float(h) for h in grid.spacing))
-    ml, _ = mg._hierarchy(K)
-    t_hier = best(lambda: mg._hierarchy(K), min(repeats, 3), budget=0.0)
-    M_nb = CompiledVCycle.from_multilevel(ml)
-    t_pack = best(lambda: CompiledVCycle.from_multilevel(ml), min(repeats, 3), budget=0.0)
-    M_py = ml.aspreconditioner(cycle="V")
-    diff = float(np.max(np.abs(M_nb @ b - M_py @ b)) / np.max(np.abs(M_py @ b)))
-    row = {"grid": "x".join(str(s) for s in grid.shape), "levels": len(ml.levels), "hierarchy": t_hier,
-           "pack": t_pack, "diff": diff}
-    for name, M in (("pyamg", M_py), ("numba", M_nb)):
-        row[f"cycle_{name}"] = best(lambda M=M: M.matvec(b), repeats)
-        x, its, info = bicgstab(K, b, M)
-        row[f"its_{name}"] = its
-        row[f"res_{name}"] = float(np.linalg.norm(b - K @ x) / np.linalg.norm(b))
-        row[f"solve_{name}"] = best(lambda M=M: bicgstab(K, b, M), repeats, budget=0.0)
+    cells, sequence = mg._grid()
+    relres = lambda x: float(np.linalg.norm(b - K @ x) / np.linalg.norm(b))  # noqa: E731
+    row = {"grid": "x".join(str(s) for s in grid.shape), "nnz": K.nnz}
+
+    # old: SciPy's products, the compiled lexicographic CSR cycle, SciPy's BiCGSTAB
+    M_old = CompiledVCycle(*mg._galerkin_levels(K))
+    row["setup_old"] = best(lambda: CompiledVCycle(*mg._galerkin_levels(K)), min(repeats, 3), budget=0.0)
+    row["levels"] = M_old.levels
+    row["cycle_old"] = best(lambda: M_old.matvec(b), repeats)
+    x, row["its_old"], _ = bicgstab(K, b, M_old)
+    row["res_old"] = relres(x)
+    row["solve_old"] = best(lambda: bicgstab(K, b, M_old), repeats, budget=0.0)
+
+    # new: the stencil hierarchy, its multicolour cycle (parallel, then on one thread), the compiled BiCGSTAB
+    variants = {"new": {}, "seq": {"parallel": False}, "lex": {"smoother": "lexicographic"}}
+    for name, kw in variants.items():
+        H = StencilHierarchy(K, cells, sequence, **kw)
+        row[f"setup_{name}"] = best(lambda kw=kw: StencilHierarchy(K, cells, sequence, **kw), min(repeats, 3),
+                                    budget=0.0)
+        out, work = np.empty(b.size + 2 * H.pad), H.work()
+        row[f"cycle_{name}"] = best(lambda H=H, out=out, work=work: H.vcycle(b, out, work), repeats)
+        x, row[f"its_{name}"], _, _ = H.bicgstab(K, b, rtol=RTOL, maxiter=500)
+        row[f"res_{name}"] = relres(x)
+        row[f"solve_{name}"] = best(lambda H=H: H.bicgstab(K, b, rtol=RTOL, maxiter=500), repeats, budget=0.0)
+        if name == "lex":  # the old cycle's arithmetic on the compiled Galerkin products: equal to rounding
+            y_old, y_new = M_old @ b, H.preconditioner() @ b
+            row["diff"] = float(np.max(np.abs(y_new - y_old)) / np.max(np.abs(y_old)))
     row["matvec"] = best(lambda: K @ b, repeats)
     return row
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="skip 1025^2 and 81^3")
+    ap.add_argument("--quick", action="store_true", help="only 257^2 and 41^3")
+    ap.add_argument("--full", action="store_true", help="also 129^3")
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args(argv)
-    print(f"# mkgrid V-cycle benchmark, {dt.datetime.now().isoformat(timespec='seconds')}")
-    print(f"# {machine()}")
+    import numba
+
+    print(f"# mkgrid linear solver benchmark, {dt.datetime.now().isoformat(timespec='seconds')}")
     warm_up()  # compile (or load from numba's cache) before anything is timed
-    head = (f"{'vertices':>12} {'lev':>3} {'matvec':>9} {'cycle PyAMG':>11} {'cycle numba':>11} {'x':>6} "
-            f"{'solve PyAMG':>11} {'solve numba':>11} {'x':>5} {'its':>7} {'V diff':>8} {'hier.':>7} {'pack':>7}")
-    print(head)
-    for number, n in CASES:
-        if args.quick and n >= 80:
-            continue
+    print(f"# {machine()}; numba: {numba.get_num_threads()} threads, {numba.threading_layer()} layer")
+    cases = [c for c in CASES + (FULL if args.full else []) if not (args.quick and c[1] in (80, 1024))]
+    print(f"{'vertices':>11} {'lev':>3} | {'set-up ms':^20} | {'V-cycle ms':^29} | {'its to 1e-8':^11} | "
+          f"{'solve ms':^29} | {'x':>4}")
+    print(f"{'':>11} {'':>3} | {'old':>6} {'new':>6} {'x':>6} | {'old':>6} {'lex':>6} {'1 thr':>6} {'new':>7} | "
+          f"{'old':>3} {'lex':>3} {'new':>3} | {'old':>7} {'lex':>6} {'1 thr':>6} {'new':>6} | {'':>4}")
+    for number, n in cases:
         r = case(number, n, args.repeats)
-        print(f"{r['grid']:>12} {r['levels']:>3} {_ms(r['matvec'])} {_ms(r['cycle_pyamg'], 11)} "
-              f"{_ms(r['cycle_numba'], 11)} {r['cycle_pyamg'] / r['cycle_numba']:>6.1f} "
-              f"{_ms(r['solve_pyamg'], 11)} {_ms(r['solve_numba'], 11)} {r['solve_pyamg'] / r['solve_numba']:>5.1f} "
-              f"{r['its_pyamg']:>3}/{r['its_numba']:<3} {r['diff']:>8.1e} {_ms(r['hierarchy'], 7)} "
-              f"{_ms(r['pack'], 7)}", flush=True)
-    print("# times in ms, best of", args.repeats, "; its = BiCGSTAB iterations (PyAMG/numba) to rtol 1e-8;",
-          "V diff = max|M_numba b - M_pyamg b| / max|M_pyamg b|; hier. = PyAMG hierarchy build (best of 3),",
-          "pack = the compiled cycle's set-up from it (best of 3)")
+        print(f"{r['grid']:>11} {r['levels']:>3} | {_ms(r['setup_old'], 6)} {_ms(r['setup_new'], 6)} "
+              f"{r['setup_old'] / r['setup_new']:>6.1f} | {_ms(r['cycle_old'], 6)} {_ms(r['cycle_lex'], 6)} "
+              f"{_ms(r['cycle_seq'], 6)} {_ms(r['cycle_new'], 7)} | {r['its_old']:>3} {r['its_lex']:>3} "
+              f"{r['its_new']:>3} | {_ms(r['solve_old'], 7)} {_ms(r['solve_lex'], 6)} {_ms(r['solve_seq'], 6)} "
+              f"{_ms(r['solve_new'], 6)} | {r['solve_old'] / r['solve_new']:>4.1f}", flush=True)
+        print(f"{'':>15}   matvec {_ms(r['matvec'], 1)} ms; relres old {r['res_old']:.1e} lex {r['res_lex']:.1e} "
+              f"new {r['res_new']:.1e}; max|M_lex b - M_old b| / max|M_old b| = {r['diff']:.1e}", flush=True)
+    print("# best of", args.repeats, "(set-up: of 3); old = SciPy's Galerkin products + the compiled CSR cycle + "
+          "SciPy's bicgstab; new = compiled Galerkin products + the multicolour cycle (all threads) + the compiled "
+          "bicgstab; lex = new with the lexicographic smoother; 1 thr = new on one thread; x = old / new")
 
 
 def _ms(t: float, width: int = 9) -> str:
-    return f"{1e3 * t:>{width}.3f}"
+    return f"{1e3 * t:>{width}.{1 if 1e3 * t >= 100 else 2}f}"
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from mkgrid.averaging import DualCellAverage, extended_density
+from mkgrid.averaging import GRADIENT_STEP, DualCellAverage, extended_density
 from mkgrid.density import Density
 from mkgrid.grid import Grid, reflect_into_box
 from mkgrid.solvers.problem import Problem
@@ -129,3 +129,97 @@ def test_newton_matrix_is_the_derivative_of_the_residual(average):
     assert np.quantile(err, 0.5) < 1e-4
     assert np.quantile(err, 0.98) < 1e-3
     assert err.max() < 5e-3
+
+
+def _unbatched_mean(avg, vertices, HS, screened):
+    """The Gauss mean one Gauss point (one density call) at a time: the loop the batched evaluation replaced."""
+    from itertools import product
+
+    g, h, d = avg.grid, avg.grid.spacing, avg.grid.dim
+    idx = np.unravel_index(screened, g.shape)
+    V = vertices.reshape(-1, d)[screened]
+    mean = 0.0
+    for q in product(range(2), repeat=d):
+        off = 0.0
+        for l in range(d):
+            off = off + h[l] * HS[..., :, l] * avg._gauss[l][idx[l], q[l]][..., None]
+        mean = mean + extended_density(avg.density, V + off)
+    return mean / 2**d
+
+
+def _unbatched_gradient(density, points, step):
+    """Central / one-sided differences one axis (two density calls) at a time, inside the unit box."""
+    out = np.empty(points.shape)
+    for k in range(points.shape[-1]):
+        up, down = points.copy(), points.copy()
+        up[..., k] = np.minimum(points[..., k] + step, 1.0)
+        down[..., k] = np.maximum(points[..., k] - step, 0.0)
+        out[..., k] = (density(up) - density(down)) / (up[..., k] - down[..., k])
+    return out
+
+
+class _Counting:
+    """A density that counts the calls of its function."""
+
+    def __init__(self, dim):
+        self.calls = 0
+        c = (0.4, 0.55, 0.5)[:dim]
+
+        def fn(*x):
+            self.calls += 1
+            return 1 + 60 * x[0] + 200 * np.exp(-sum((xi - ci) ** 2 for xi, ci in zip(x, c)) / 0.01)
+
+        self.density = Density(fn, dim)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_batched_density_evaluation_equals_the_unbatched(dim):
+    """All Gauss points in one call of the density, the finite differences of the gradient in one call: the same
+    values as one call per Gauss point and per axis, and 2 + 1 calls per evaluation and linearisation."""
+    from mkgrid.averaging import extended_gradient
+    from mkgrid.stencils import second_differences
+
+    g = Grid(10 if dim == 2 else 6, dim)
+    counting = _Counting(dim)
+    dens = counting.density
+    avg = DualCellAverage(g, dens)
+    rng = np.random.default_rng(dim)
+    v = 2e-3 * rng.standard_normal(g.shape)
+    from mkgrid.stencils import gradient
+
+    V = g.points + gradient(v, g.spacing)
+    H = second_differences(v, g.spacing)
+    counting.calls = 0
+    out = avg(V, H)
+    assert counting.calls == 2
+    assert 0 < out.screened.size < g.size
+    assert np.array_equal(out.mean, _unbatched_mean(avg, V, out.hessians, out.screened))
+    # the finite differences: inside the box, next to its faces and outside (reflected)
+    pts = np.concatenate([V.reshape(-1, dim), rng.uniform(-0.3, 1.3, (50, dim))])
+    counting.calls = 0
+    batched = extended_gradient(dens, pts, 0.01)
+    assert counting.calls == 1
+    from mkgrid.grid import reflect_into_box
+
+    inside = reflect_into_box(pts)
+    sign = np.where((pts >= 0) & (pts <= 1) | (np.mod(np.floor(pts), 2.0) == 0.0), 1.0, -1.0)
+    assert np.array_equal(batched, sign * _unbatched_gradient(dens, inside, 0.01))
+    # the derivatives: the vertices' and the Gauss points' gradients in one call
+    counting.calls = 0
+    grad, dH = avg.derivatives(V, out)
+    assert counting.calls == 1
+    delta = 1.0 - out.centre / out.mean
+    from mkgrid.averaging import _limiter
+
+    g_of, dg = _limiter(delta, out.delta0)
+    a_c, a_m = 1.0 - dg, g_of + dg * out.centre / out.mean
+    ref = extended_gradient(dens, V, g.spacing * GRADIENT_STEP).reshape(-1, dim)
+    ref[out.screened] *= a_c[:, None]
+    use = np.abs(a_m) > 1e-4
+    assert use.any()
+    gauss = out.points[:, use]
+    per_point = [extended_gradient(dens, gauss[q], g.spacing * GRADIENT_STEP) for q in range(gauss.shape[0])]
+    g_mean = sum(per_point[1:], per_point[0])
+    ref[out.screened[use]] += a_m[use, None] * g_mean / 2**dim
+    assert np.max(np.abs(grad.reshape(-1, dim) - ref)) <= 1e-12 * np.max(np.abs(ref))
+    assert np.abs(dH[use]).max() > 0 and np.all(dH[~use] == 0)

@@ -175,3 +175,34 @@ def test_positivity_is_checked_finer_than_the_grid():
     dens.validate_on(g.cell_centres)
     with pytest.raises(InputError, match=r"not positive at x=0\.03125, y=0 \(a sample point\)"):
         mkgrid.solve(expr, n=16)
+
+
+@pytest.mark.parametrize("number", [1, 2, 3, 4, 5])
+def test_example_gradients_match_central_differences(number):
+    """The exact gradients of the smooth examples (the Newton drift) against central differences of the density,
+    inside and outside the box, at the centres of the bump, the rings and the spiral, and on the spiral's branch
+    cut of arctan2 (x < 0.7, y = 0.5), where the density is smooth."""
+    dens = example(number).density.normalized()
+    assert dens.has_gradient
+    d = dens.dim
+    rng = np.random.default_rng(number)
+    p = rng.uniform(-0.2, 1.2, (3000, d))
+    p[0] = 0.5
+    p[1, :2] = (0.7, 0.5)
+    p[2:50, 0] = np.linspace(-0.2, 0.69, 48)
+    p[2:50, 1] = 0.5
+    eps = 1e-6
+    fd = np.empty(p.shape)
+    for k in range(d):
+        e = np.zeros(d)
+        e[k] = eps
+        fd[:, k] = (dens(p + e) - dens(p - e)) / (2 * eps)
+    g = dens.gradient(p)
+    assert g.shape == p.shape
+    assert np.max(np.abs(g - fd)) < 1e-7 * np.max(np.abs(fd))
+
+
+def test_example_6_keeps_finite_differences():
+    """The 3-D spiral jumps across the line x = 0.7, y = 0.5 (its angle ignores z): its gradient is unbounded
+    there, and the Newton drift keeps the bounded quarter-cell differences."""
+    assert not example(6).density.has_gradient

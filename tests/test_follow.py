@@ -37,8 +37,9 @@ def test_one_converged_result_per_frame_equal_to_cold_solves(moving):
 
 def test_extrapolated_warm_starts_need_no_more_fine_iterations(moving):
     """From the extrapolated guess the fine grid needs no more Newton iterations than a cold solve from its
-    coarse-to-fine start (which also solves every coarser level), and fewer than from the last frame alone
-    (measured at 20 frames: 3.0, 3.0 and 4.0 on average)."""
+    coarse-to-fine start (which also solves every coarser level) or than from the last frame alone, and it
+    starts closer: its first fine-grid residual is smaller than the last frame's (measured at 20 frames: 3.0
+    iterations each with the exact Newton matrix; 3.0, 3.0 and 4.0 with the monotone one)."""
     cold, warm = moving
     frames = [_bump(k / 19) for k in range(20)]
     with warnings.catch_warnings():
@@ -46,7 +47,10 @@ def test_extrapolated_warm_starts_need_no_more_fine_iterations(moving):
         last = list(mkgrid.follow(frames, n=32, tol=1e-9, extrapolate=False))
     mean = {name: np.mean([r.iterations for r in runs[2:]]) for name, runs in
             (("cold", cold), ("warm", warm), ("last", last))}
-    assert mean["warm"] <= mean["cold"] and mean["warm"] < mean["last"], mean
+    assert mean["warm"] <= mean["cold"] and mean["warm"] <= mean["last"], mean
+    start = {name: np.mean([[h for h in r.history if h.grid_n == 32][0].residual for r in runs[2:]])
+             for name, runs in (("warm", warm), ("last", last))}
+    assert start["warm"] < 0.5 * start["last"], start
     # a frame that repeats the previous density starts at the solution
     same = list(mkgrid.follow([_bump(0.3)] * 3, n=16, tol=1e-9))
     assert same[2].iterations <= 1 and np.abs(same[2].vertices - same[0].vertices).max() < 1e-8

@@ -86,8 +86,9 @@ def test_exponential_is_untangled():
     r = mkgrid.solve("exp(10*x)", n=64)
     assert r.converged, r.message
     _usable(r)
-    # a function of x alone: every y-line is the same, y' = y
-    assert np.abs(r.vertices[..., 1] - Grid(64, 2).points[..., 1]).max() < 1e-8
+    # a function of x alone: every y-line is the same, y' = y (up to the linear solves' tolerance: the y part of
+    # every Newton step is zero only to BiCGSTAB's forcing tolerance, measured 5e-8, far below a cell, 1.6e-2)
+    assert np.abs(r.vertices[..., 1] - Grid(64, 2).points[..., 1]).max() < 1e-6
 
 
 def test_steep_power_in_3d_stays_in_the_box():

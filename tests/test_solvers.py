@@ -367,3 +367,79 @@ def test_resume_from_a_saved_potential(tmp_path):
         mkgrid.solve(1, n=16, initial_potential=np.zeros((9, 9)))
     with pytest.raises(mkgrid.InputError, match="initial_potential contains non-finite values"):
         mkgrid.solve(1, n=16, initial_potential=np.full((17, 17), np.nan))
+
+
+# ---------------------------------------------------------------------------
+# small grids: the levels of a nested solve, LU with its factorisation reused
+# ---------------------------------------------------------------------------
+
+def test_levels_of_a_nested_solve():
+    """2-D: N/2 and the levels below it with at least 32 cells; 3-D: every level down to fewer than 16 cells."""
+    from mkgrid.solvers.driver import _levels
+
+    def cells(n, dim):
+        return [g.cells[0] for g in _levels(Grid(n, dim))]
+
+    assert cells(8, 2) == [8]
+    assert cells(16, 2) == [8, 16]
+    assert cells(32, 2) == [16, 32]
+    assert cells(64, 2) == [32, 64]
+    assert cells(256, 2) == [32, 64, 128, 256]
+    assert cells(40, 2) == [20, 40]
+    assert cells(32, 3) == [8, 16, 32]
+
+
+def test_reused_factorisation_gives_the_newton_step():
+    """A Newton step preconditioned by the previous step's LU factors solves its own system to the forcing
+    tolerance; where that iteration does not contract, the new matrix is factored."""
+    from mkgrid.linalg import DirectSolver
+    from mkgrid.solvers.newton import NewtonOptions, Problem, _Carry, _null_space_step
+
+    r = mkgrid.solve(1, n=16)
+    g, dens = r.grid, r.density
+    prob = Problem(g, dens, average=True)
+    opts = NewtonOptions()
+    # two iterates near the solution, as in the last Newton steps of a level
+    v = r.potential - g.quadratic()
+    x = g.points
+    st0 = prob.evaluate(v + 2e-4 * np.cos(np.pi * x[..., 0]) * np.cos(2 * np.pi * x[..., 1]))
+    rhs0 = -(st0.value - st0.value.mean()).ravel()
+    backend = DirectSolver()
+    _, _, carry = _null_space_step(prob, st0, opts, backend, rhs0, 1e-10, _Carry())
+    assert backend.stats.setups == 1
+    st1 = prob.evaluate(v)
+    rhs1 = -(st1.value - st1.value.mean()).ravel()
+    assert carry.setup_time > 0
+    for rtol in (1e-3, 1e-8):
+        reused, fresh = DirectSolver(), DirectSolver()
+        c = _Carry(solve=carry.solve, setup_time=float("inf"))  # no time limit: the iteration itself is tested
+        dv, dk, _ = _null_space_step(prob, st1, opts, reused, rhs1, rtol, c)
+        dv_ref, dk_ref, _ = _null_space_step(prob, st1, opts, fresh, rhs1, rtol, _Carry())
+        assert reused.stats.setups == 0 and fresh.stats.setups == 1
+        # both solve K dv - dk 1 = rhs (pinned): compare up to a constant in dv
+        scale = np.max(np.abs(dv_ref - dv_ref.mean()))
+        assert np.max(np.abs((dv - dv.mean()) - (dv_ref - dv_ref.mean()))) < 30 * rtol * scale
+        assert abs(dk - dk_ref) < 30 * rtol * (abs(dk_ref) + scale)
+    # where refining would cost more than a factorisation, or a factorisation of an unrelated matrix does not
+    # contract, the step factors its own
+    backend = DirectSolver()
+    _null_space_step(prob, st1, opts, backend, rhs1, 1e-8, _Carry(solve=carry.solve, setup_time=0.0))
+    assert backend.stats.setups == 1
+    other = Problem(g, dens, average=True).matrix(st0, drift=False, pin=True)
+    unrelated = _Carry(solve=DirectSolver().setup(2.0 * other + 0.5 * other.T), setup_time=float("inf"))
+    backend = DirectSolver()
+    _null_space_step(prob, st1, opts, backend, rhs1, 1e-10, unrelated)
+    assert backend.stats.setups == 1
+
+
+@pytest.mark.parametrize("number", [1, 2, 3])
+@pytest.mark.parametrize("n", [16, 32, 64])
+def test_small_grids_give_the_tight_answer(number, n):
+    """The fast paths of small grids (fewer levels, LU with reused factors, compiled kernels, exact gradients) stop
+    at the default tolerance with the vertices of a solve to 1e-10 to three digits of the estimated error."""
+    fast = mkgrid.solve(number, n=n)
+    ref = mkgrid.solve(number, n=n, tol=1e-10)
+    assert fast.converged and ref.converged
+    assert np.max(np.abs(fast.vertices - ref.vertices)) < 1e-3 * fast.estimate.error
+    assert abs(fast.estimate.error - ref.estimate.error) < 1e-3 * ref.estimate.error
+    assert fast.linear_solver == ("direct" if n <= 16 else "multigrid")

@@ -15,7 +15,7 @@ from mkgrid.solvers.problem import Problem
 from mkgrid.stencils import operator_coefficients, pattern
 
 pytest.importorskip("numba")
-from mkgrid._vcycle import CompiledVCycle, gauss_seidel, lu_solve  # noqa: E402
+from mkgrid._vcycle import CompiledVCycle, StencilVCycle, gauss_seidel, lu_solve  # noqa: E402
 
 
 def _isotropic(cells, box):
@@ -139,24 +139,54 @@ def _solve(mg, K, b, compiled, monkeypatch):
     with monkeypatch.context() as m:
         m.setattr(linalg, "_compiled_vcycle_available", lambda: compiled)
         x = mg.setup(K)(b, rtol=1e-12)
-    assert isinstance(mg._preconditioner, CompiledVCycle) == compiled
+    assert isinstance(mg._preconditioner, (CompiledVCycle, StencilVCycle)) == compiled
     return x
 
 
-def test_multigrid_solution_and_iterations(case, monkeypatch):
+@pytest.mark.parametrize("smoother", ["lexicographic", "csr"])
+def test_multigrid_solution_and_iterations(case, monkeypatch, smoother):
+    """The compiled paths with PyAMG's (lexicographic) cycle against PyAMG's: the same solution and iterations.
+
+    ``"lexicographic"``: the stencil hierarchy and the compiled BiCGSTAB; ``"csr"``: :class:`CompiledVCycle` and
+    SciPy's BiCGSTAB (the path of matrices that are no grid stencils).
+    """
     g, K, _, _, b = case
     spacing = tuple(float(h) for h in g.spacing)
     x_lu = DirectSolver().setup(K)(b)
     runs = {}
     for compiled in (True, False):
-        mg = MultigridSolver(g.cells, g.dim, spacing)
+        mg = MultigridSolver(g.cells, g.dim, spacing, smoother="lexicographic")
+        if smoother == "csr":
+            monkeypatch.setattr(linalg.MultigridSolver, "_rebuild", _without_stencil)
         x = _solve(mg, K, b, compiled, monkeypatch)
+        monkeypatch.undo()
+        if compiled:
+            assert isinstance(mg._preconditioner, CompiledVCycle if smoother == "csr" else StencilVCycle)
         assert np.linalg.norm(x - x_lu) / np.linalg.norm(x_lu) < 1e-9
         runs[compiled] = (x, mg.stats.iterations)
     assert runs[True][1] == runs[False][1]  # the same BiCGSTAB iteration count with either preconditioner
     # the two solutions agree as each agrees with LU: the preconditioners differ by rounding (~1e-16) on the
     # coarsest grid, which BiCGSTAB on the nearly singular Newton matrices (shift 1e-3) amplifies to ~1e-12
     assert np.linalg.norm(runs[True][0] - runs[False][0]) / np.linalg.norm(x_lu) < 1e-9
+
+
+_rebuild = MultigridSolver._rebuild
+
+
+def _without_stencil(self, A):
+    """``MultigridSolver._rebuild`` as for a matrix that is no grid stencil."""
+    import mkgrid._vcycle as V
+
+    real = V.StencilHierarchy
+
+    def refuse(*args, **kwargs):
+        raise ValueError("no stencil (test)")
+
+    V.StencilHierarchy = refuse
+    try:
+        _rebuild(self, A)
+    finally:
+        V.StencilHierarchy = real
 
 
 def test_bicgstab_is_bitwise_the_same_with_the_same_coarse_solve(case):
@@ -183,18 +213,28 @@ def test_default_uses_the_compiled_cycle():
     g, K = _isotropic((16, 16), ((0, 1), (0, 1)))
     mg = MultigridSolver(g.cells, g.dim)
     mg.setup(K)
-    assert isinstance(mg._preconditioner, CompiledVCycle) == linalg._compiled_vcycle_available()
+    assert isinstance(mg._preconditioner, StencilVCycle) == linalg._compiled_vcycle_available()
+    assert mg._preconditioner.hierarchy.smoother == "multicolour"
 
 
-def test_solve_gives_the_same_vertices_with_either_preconditioner(monkeypatch):
+@pytest.mark.parametrize("smoother, tol", [("lexicographic", 1e-12), ("multicolour", 1e-6)])
+def test_solve_gives_the_same_vertices_with_either_preconditioner(monkeypatch, smoother, tol):
+    """Whole solves: the compiled path with PyAMG's cycle gives PyAMG's vertices to rounding; the multicolour
+    cycle (other inexact Newton steps) the same vertices to the solve's accuracy."""
     used = []
-    rebuild = MultigridSolver._rebuild
 
     def spy(self, A):
-        rebuild(self, A)
-        used.append(isinstance(self._preconditioner, CompiledVCycle))
+        _rebuild(self, A)
+        used.append(isinstance(self._preconditioner, StencilVCycle))
 
     monkeypatch.setattr(MultigridSolver, "_rebuild", spy)
+    post_init = MultigridSolver.__post_init__
+
+    def choose(self):
+        post_init(self)
+        self.smoother = smoother
+
+    monkeypatch.setattr(MultigridSolver, "__post_init__", choose)
     compiled = mkgrid.solve(1, n=32)
     assert used and all(used)
     used.clear()
@@ -203,4 +243,4 @@ def test_solve_gives_the_same_vertices_with_either_preconditioner(monkeypatch):
         plain = mkgrid.solve(1, n=32)
     assert used and not any(used)
     assert compiled.report()["linear_solver"] == "multigrid"
-    assert np.max(np.abs(compiled.vertices - plain.vertices)) < 1e-12
+    assert np.max(np.abs(compiled.vertices - plain.vertices)) < tol

@@ -42,11 +42,22 @@ With :math:`q = x' + h\bar H\xi`,
 (bars: the same Gauss means).  Gradients of ρ′ are central differences of the
 reflected density with a quarter-cell step (a density's own ``gradient`` method
 is used where it has one).
+
+Cost
+----
+One evaluation calls the density twice (the vertices; every Gauss point of
+every screened vertex at once) and one linearisation once (the vertices and
+the Gauss points, each with its ``2d`` shifted copies for the differences),
+whatever the grid: on small grids the calls, not the arithmetic, are the cost.
+Where numba is installed the screening, the Gauss points, the blend and the
+linearisation run compiled (:mod:`mkgrid._evaluate`, the same arithmetic as
+the NumPy code here, which stays the tested reference).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from itertools import product
 
 import numpy as np
@@ -54,9 +65,19 @@ import numpy as np
 from .grid import Grid, reflect_into_box
 from .stencils import hessian, reflect_pad
 
+try:  # compiled screening (mkgrid._evaluate) where numba is installed
+    from . import _evaluate
+except ImportError:  # pragma: no cover - numba is a dependency
+    _evaluate = None
+
 __all__ = ["DualCellAverage", "DualCellDensity", "central_hessian", "extended_density", "extended_gradient"]
 
 _T = 0.5 / np.sqrt(3.0)  # two-point Gauss nodes on [-1/2, 1/2]
+#: the step of the central differences of a density without its own gradient, in cells: small, so that the
+#: Newton matrix is the derivative where the density varies within a cell (Example 6 next to its line: 7 Newton
+#: steps at 40^3 with h/4, 5 with h/256 and the exact Jacobian of Problem.newton_matrices)
+GRADIENT_STEP = 1.0 / 256
+
 #: relative change of the density across a face's half cell at which delta0 is half-way to face_delta0
 FACE_STEEPNESS = 0.05
 
@@ -71,6 +92,8 @@ def _all_inside(points: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> boo
     """Whether every point lies in the closed box (then no reflection work is needed)."""
     if not points.size:
         return False
+    if _evaluate is not None and points.dtype == np.float64 and points.flags.c_contiguous:
+        return _evaluate.inside(points, lower, upper)
     lo, hi = points.min(), points.max()
     if lo >= lower.max() and hi <= upper.min():  # decides it for a cube (the unit box) in two passes
         return True
@@ -79,21 +102,25 @@ def _all_inside(points: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> boo
                for k in range(points.shape[-1]))
 
 
-def extended_density(density, points: np.ndarray) -> np.ndarray:
-    """ρ′ at ``points`` (shape ``(..., d)``), extended outside the density's box by even reflection."""
-    lower, upper = _bounds(density)
+def extended_density(density, points: np.ndarray, bounds=None) -> np.ndarray:
+    """ρ′ at ``points`` (shape ``(..., d)``), extended outside the density's box by even reflection.
+
+    ``bounds`` are the box's lower and upper corners, where the caller has them (default: the density's box).
+    """
+    lower, upper = _bounds(density) if bounds is None else bounds
     return density(points if _all_inside(points, lower, upper) else reflect_into_box(points, lower, upper))
 
 
-def extended_gradient(density, points: np.ndarray, step) -> np.ndarray:
+def extended_gradient(density, points: np.ndarray, step, bounds=None) -> np.ndarray:
     """∇ρ′ of the reflected extension: ∇ρ′ at the reflected point, its sign flipped per reflection.
 
     ∇ρ′ is the density's own ``gradient`` where it has one, else central
     differences with ``step`` (one per axis, or one number) inside the box,
     one-sided within ``step`` of a face (a difference across the face would
-    see the kink of the extension).
+    see the kink of the extension).  The ``2d`` shifted copies of the points
+    are evaluated in one call of the density.  ``bounds`` as for :func:`extended_density`.
     """
-    lower, upper = _bounds(density)
+    lower, upper = _bounds(density) if bounds is None else bounds
     if _all_inside(points, lower, upper):
         inside, sign = points, 1.0
     else:
@@ -103,13 +130,18 @@ def extended_gradient(density, points: np.ndarray, step) -> np.ndarray:
         sign = np.where(in_box | (np.mod(np.floor((points - lower) / (upper - lower)), 2.0) == 0.0), 1.0, -1.0)
     if getattr(density, "has_gradient", False):
         return sign * density.gradient(inside)
-    steps = np.broadcast_to(np.asarray(step, dtype=float), (points.shape[-1],))
+    d = points.shape[-1]
+    steps = np.broadcast_to(np.asarray(step, dtype=float), (d,))
+    # shifted[0, k] = inside moved up along axis k (not past the face), shifted[1, k] down
+    shifted = np.empty((2, d) + inside.shape)
+    shifted[...] = inside
+    for k in range(d):
+        shifted[0, k, ..., k] = np.minimum(inside[..., k] + steps[k], upper[k])
+        shifted[1, k, ..., k] = np.maximum(inside[..., k] - steps[k], lower[k])
+    values = density(shifted)
     out = np.empty(points.shape)
-    for k in range(points.shape[-1]):
-        up, down = inside.copy(), inside.copy()
-        up[..., k] = np.minimum(inside[..., k] + steps[k], upper[k])
-        down[..., k] = np.maximum(inside[..., k] - steps[k], lower[k])
-        out[..., k] = (density(up) - density(down)) / (up[..., k] - down[..., k])
+    for k in range(d):
+        out[..., k] = (values[0, k] - values[1, k]) / (shifted[0, k, ..., k] - shifted[1, k, ..., k])
     return sign * out
 
 
@@ -125,12 +157,41 @@ def _limiter(delta: np.ndarray, delta0: float) -> tuple[np.ndarray, np.ndarray]:
     return delta * d4 / den, d4 * (d4 + 5 * e4) / (den * den)
 
 
-def _offsets(H: np.ndarray, xi: list[np.ndarray], h) -> np.ndarray:
-    """``H diag(h) xi`` for per-axis node values ``xi`` broadcastable against ``H[..., 0, 0]`` and widths ``h``."""
+def _offsets(H: np.ndarray, xi: np.ndarray, h) -> np.ndarray:
+    """``H diag(h) xi`` per Gauss point: ``H`` shaped ``(m, d, d)``, node values ``xi`` ``(q, m, d)``, widths ``h``;
+    shaped ``(q, m, d)``."""
     out = 0.0
-    for l, x in enumerate(xi):
-        out = out + h[l] * H[..., :, l] * x[..., None]
+    for l in range(xi.shape[-1]):
+        out = out + h[l] * H[None, :, :, l] * xi[:, :, l, None]
     return out
+
+
+def _gauss_sum(values: np.ndarray):
+    """The sum over the Gauss points (the first axis), in their order."""
+    out = values[0]
+    for q in range(1, values.shape[0]):
+        out = out + values[q]
+    return out
+
+
+@lru_cache(maxsize=16)
+def _node_tables(grid: Grid) -> tuple[list, np.ndarray]:
+    """Per axis the two Gauss nodes of every vertex's dual cell (half cells on the faces), and per Gauss point
+    (``product(range(2), repeat=d)``) every vertex's nodes, ``(2**d, n, d)``: once per grid."""
+    gauss = []
+    for n in grid.cells:
+        g = np.tile([-_T, _T], (n + 1, 1))
+        g[0] = 0.25 + 0.5 * np.array([-_T, _T])
+        g[-1] = -0.25 + 0.5 * np.array([-_T, _T])
+        gauss.append(g)
+    d = grid.dim
+    table = np.empty((2**d,) + grid.shape + (d,))
+    for j, q in enumerate(product(range(2), repeat=d)):
+        for k in range(d):
+            shape = [1] * d
+            shape[k] = grid.cells[k] + 1
+            table[j, ..., k] = gauss[k][:, q[k]].reshape(shape)
+    return gauss, table.reshape(2**d, -1, d)
 
 
 @dataclass
@@ -157,6 +218,10 @@ class DualCellDensity:
     centre: np.ndarray
     mean: np.ndarray
     hessians: np.ndarray
+    #: the Gauss points of the screened vertices, ``(2**d, len(screened), d)`` (reused by the derivatives)
+    points: np.ndarray | None = None
+    #: the weights ``(1 - g', g + g' rho'/mean)`` of the derivatives at the screened vertices, where computed
+    weights: tuple | None = None
 
 
 class DualCellAverage:
@@ -210,15 +275,23 @@ class DualCellAverage:
         self.delta0 = delta0
         self.face_delta0 = face_delta0
         self.screen = screen
-        self._gauss = []
-        for n in grid.cells:
-            gauss = np.tile([-_T, _T], (n + 1, 1))
-            gauss[0] = 0.25 + 0.5 * np.array([-_T, _T])
-            gauss[-1] = -0.25 + 0.5 * np.array([-_T, _T])
-            self._gauss.append(gauss)
+        self._gauss, self._table = _node_tables(grid)
+        self._bounds = _bounds(density)
+        #: whether the compiled kernels (:mod:`mkgrid._evaluate`) are used; else the NumPy reference
+        self.compiled = _evaluate is not None
+
+    def _density(self, points: np.ndarray) -> np.ndarray:
+        return extended_density(self.density, points, self._bounds)
 
     def _screened(self, rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Flat indices of the vertices where the Gauss mean is computed, and their delta0."""
+        """Flat indices of the vertices where the Gauss mean is computed, and their delta0 (compiled where numba
+        is installed: :func:`mkgrid._evaluate.screen`, the same arithmetic as :meth:`_screened_numpy`)."""
+        if self.compiled:
+            return _evaluate.screen(rho, self.delta0, self.face_delta0, FACE_STEEPNESS, self.screen)
+        return self._screened_numpy(rho)
+
+    def _screened_numpy(self, rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_screened` with NumPy: the reference."""
         d = rho.ndim
         pad = reflect_pad(rho)
         second = np.zeros(rho.shape)
@@ -246,10 +319,10 @@ class DualCellAverage:
         flat = np.flatnonzero(mask)
         return flat, delta0.reshape(-1)[flat]
 
-    def _nodes(self, idx):
-        """Per Gauss point, the node coordinates ``xi`` (one array per axis) of the vertices ``idx``."""
-        for q in product(range(2), repeat=self.grid.dim):
-            yield [self._gauss[k][idx[k], q[k]] for k in range(self.grid.dim)]
+    def _nodes(self, flat: np.ndarray) -> np.ndarray:
+        """The node coordinates ``xi`` of the vertices with flat indices ``flat``, shaped ``(2**d, m, d)``
+        (Gauss points in the order of ``product(range(2), repeat=d)``)."""
+        return self._table[:, flat]
 
     def __call__(self, vertices: np.ndarray, H) -> DualCellDensity:
         r"""The density of every vertex's dual cell at moved vertices ``vertices``.
@@ -258,27 +331,49 @@ class DualCellAverage:
         or the second differences ``(diag, cross_plus, cross_minus)`` it is made
         from; then it is formed only at the vertices that need it.
         """
-        grid, h, d = self.grid, self.grid.spacing, self.grid.dim
-        rho = extended_density(self.density, vertices)
+        h, d = self.grid.spacing, self.grid.dim
+        rho = self._density(vertices)
         screened, delta0 = self._screened(rho)
         empty = np.zeros(0)
         if screened.size == 0:
-            return DualCellDensity(rho, 0, screened, empty, empty, empty, np.zeros((0, d, d)))
-        idx = np.unravel_index(screened, grid.shape)
-        V = vertices.reshape(-1, d)[screened]
-        if isinstance(H, tuple):
-            diag, cp, cm = (a.reshape(-1, a.shape[-1])[screened] for a in H)
-            HS = central_hessian(diag, cp, cm)
+            return DualCellDensity(rho, 0, screened, empty, empty, empty, np.zeros((0, d, d)), np.zeros((2**d, 0, d)),
+                                   (empty, empty) if self.compiled else None)
+        if isinstance(H, tuple) and self.compiled:
+            points, HS = _evaluate.gauss_points(vertices, *H, screened, self._table, h)
         else:
-            HS = H.reshape(-1, d, d)[screened]
-        mean = 0.0
-        for xi in self._nodes(idx):
-            mean = mean + extended_density(self.density, V + _offsets(HS, xi, h))
-        mean = mean / 2**d
+            V = vertices.reshape(-1, d)[screened]
+            if isinstance(H, tuple):
+                diag, cp, cm = (a.reshape(-1, a.shape[-1])[screened] for a in H)
+                HS = central_hessian(diag, cp, cm)
+            else:
+                HS = H.reshape(-1, d, d)[screened]
+            points = V + _offsets(HS, self._nodes(screened), h)
+        # every Gauss point of every screened vertex in one call of the density
+        values = self._density(points)
+        if self.compiled:
+            averaged, centre, mean, weights = _evaluate.blend(rho, screened, delta0, values)
+            return DualCellDensity(rho, averaged, screened, delta0, centre, mean, HS, points, weights)
+        mean = _gauss_sum(values) / 2**d
         centre = rho.reshape(-1)[screened]
         delta = 1.0 - centre / mean
         rho.reshape(-1)[screened] = centre + _limiter(delta, delta0)[0] * mean
-        return DualCellDensity(rho, int(np.sum(np.abs(delta) > delta0)), screened, delta0, centre, mean, HS)
+        return DualCellDensity(rho, int(np.sum(np.abs(delta) > delta0)), screened, delta0, centre, mean, HS,
+                               points)
+
+    def drift(self, vertices: np.ndarray, dual: DualCellDensity, weight: np.ndarray, normal: np.ndarray):
+        r"""The Newton linearisation in one compiled pass (:func:`mkgrid._evaluate.drift`, the arithmetic of
+        :meth:`derivatives` and :meth:`mkgrid.solvers.problem.Problem._linearisation`): the drift
+        :math:`-w\,\partial\rho_i/\partial x'_i` (zero along the normal on the faces, ``normal`` the per-axis face
+        flags of the vertices, ``(n, d)``) and :math:`w\,\mathrm{sym}(\partial\rho_i/\partial\bar H)` at the
+        screened vertices, for the weight ``w`` per vertex.  Needs the ``weights`` of a compiled evaluation."""
+        h, d = self.grid.spacing, self.grid.dim
+        a_c, a_m = dual.weights
+        use = np.flatnonzero(np.abs(a_m) > 1e-4)
+        points = vertices.reshape(-1, d)
+        if use.size:
+            points = np.concatenate([points, dual.points[:, use].reshape(-1, d)])
+        grad = extended_gradient(self.density, points, h * GRADIENT_STEP, self._bounds)
+        return _evaluate.drift(grad, weight, dual.screened, dual.weights, use, self._table, h, normal)
 
     def derivatives(self, vertices: np.ndarray, dual: DualCellDensity) -> tuple[np.ndarray, np.ndarray]:
         r""":math:`\partial\rho_i/\partial x'_i` (shape ``grid.shape + (d,)``) and
@@ -292,24 +387,33 @@ class DualCellAverage:
         its weight exceeds 1e-4.
         """
         grid, h, d = self.grid, self.grid.spacing, self.grid.dim
-        grad = extended_gradient(self.density, vertices, h / 4)
         dH = np.zeros((dual.screened.size, d, d))
         if dual.screened.size == 0:
-            return grad, dH
+            return extended_gradient(self.density, vertices, h * GRADIENT_STEP, self._bounds), dH
         delta = 1.0 - dual.centre / dual.mean
         g_of, dg = _limiter(delta, dual.delta0)
         a_c, a_m = 1.0 - dg, g_of + dg * dual.centre / dual.mean
+        use = np.flatnonzero(np.abs(a_m) > 1e-4)
+        if not use.size:
+            grad = extended_gradient(self.density, vertices, h * GRADIENT_STEP, self._bounds)
+            grad.reshape(-1, d)[dual.screened] *= a_c[:, None]
+            return grad, dH
+        # the vertices and the Gauss points of the mean in one evaluation of the gradient
+        xi = self._nodes(dual.screened[use])
+        if dual.points is not None:
+            gauss = dual.points[:, use]
+        else:
+            V = vertices.reshape(-1, d)[dual.screened[use]]
+            gauss = V + _offsets(dual.hessians[use], xi, h)
+        both = extended_gradient(self.density, np.concatenate([vertices.reshape(-1, d), gauss.reshape(-1, d)]),
+                                 h * GRADIENT_STEP, self._bounds)
+        nv = grid.size
+        grad = both[:nv].reshape(vertices.shape)
+        g = both[nv:].reshape(xi.shape)
         flat_g = grad.reshape(-1, d)
         flat_g[dual.screened] *= a_c[:, None]
-        use = np.flatnonzero(np.abs(a_m) > 1e-4)
-        if use.size:
-            sub = tuple(i[use] for i in np.unravel_index(dual.screened, grid.shape))
-            V = vertices.reshape(-1, d)[dual.screened[use]]
-            g_mean, dH_mean = 0.0, 0.0
-            for xi in self._nodes(sub):
-                g = extended_gradient(self.density, V + _offsets(dual.hessians[use], xi, h), h / 4)
-                g_mean = g_mean + g
-                dH_mean = dH_mean + g[:, :, None] * (h * np.stack(xi, axis=-1))[:, None, :]
-            flat_g[dual.screened[use]] += a_m[use, None] * g_mean / 2**d
-            dH[use] = a_m[use, None, None] * dH_mean / 2**d
+        g_mean = _gauss_sum(g)
+        dH_mean = _gauss_sum(g[:, :, :, None] * (h * xi)[:, :, None, :])
+        flat_g[dual.screened[use]] += a_m[use, None] * g_mean / 2**d
+        dH[use] = a_m[use, None, None] * dH_mean / 2**d
         return grad, dH

@@ -231,10 +231,17 @@ class Density:
             view = np.asarray(c, dtype=float).view()
             view.setflags(write=False)
             views.append(view)
+        shape = views[0].shape if views else ()
+        if any(v.shape != shape for v in views):
+            shape = None
         try:
             with np.errstate(all="ignore"):
                 vals = np.asarray(self.function(*views), dtype=float)
-            return self.scale * np.broadcast_to(vals, np.broadcast_shapes(*(np.shape(c) for c in coords)))
+            if shape is not None and vals.shape == shape:  # the common case, without broadcasting's overhead
+                return self.scale * vals
+            if shape is None:
+                shape = np.broadcast_shapes(*(v.shape for v in views))
+            return self.scale * np.broadcast_to(vals, shape)
         except InputError:
             raise
         except Exception as exc:  # a user's callable: its failure is bad input, named in one line

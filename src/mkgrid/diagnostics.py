@@ -40,6 +40,7 @@ from itertools import product
 
 import numpy as np
 
+from ._optional import available
 from .controls import _det  # closed-form 2x2 / 3x3 determinants: numpy's batched LU is 20x slower
 
 __all__ = ["Diagnostics", "cell_jacobian", "corner_jacobians", "cell_centres", "global_displacement",
@@ -120,6 +121,15 @@ def corner_jacobians(vertices: np.ndarray, spacing=None) -> np.ndarray:
     return np.stack(out)
 
 
+def _min_corner_jacobian(vertices: np.ndarray, spacing=None) -> np.ndarray:
+    """Per cell, the smallest of its :func:`corner_jacobians` (compiled where numba is installed)."""
+    if available("numba"):
+        from ._cellkernels import min_corner_jacobian
+
+        return min_corner_jacobian(vertices, _spacing(vertices, spacing))
+    return corner_jacobians(vertices, spacing).min(axis=0)
+
+
 def outside_vertices(vertices: np.ndarray, tol: float = 1e-12, box=None) -> int:
     """Number of vertices with a coordinate outside the box (default ``[0, 1]^d``; by more than ``tol`` of a side)
     or not finite."""
@@ -189,7 +199,7 @@ def diagnose(vertices: np.ndarray, reference: np.ndarray, density,
     box = None if grid is None else grid.box
     lo, hi = (0.0, 1.0) if grid is None else (grid.lower, grid.upper)
     J = cell_jacobian(vertices, spacing)
-    corners = corner_jacobians(vertices, spacing).min(axis=0)
+    corners = _min_corner_jacobian(vertices, spacing)
     centres = np.clip(cell_centres(vertices), lo, hi)
     target = 1.0 / density(centres)
     disp = global_displacement(vertices, reference, spacing)

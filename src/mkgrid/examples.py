@@ -9,6 +9,13 @@ plane, which the squared cosine does not see, and ``arctan2`` is defined on the
 line :math:`x = 0.7`, where grid vertices lie.  Example 6's angle ignores
 :math:`z`, so its density jumps across the line :math:`x=0.7, y=0.5`; its mass
 quadrature is graded towards that line.
+
+Examples 1-5 carry their exact gradients (the Newton linearisation uses them
+instead of finite differences; tested against central differences).  Example 3's
+density is smooth although its formula uses ``arctan2``:
+:math:`r\cos(\theta - 10r^2) = X\cos 10r^2 + Y\sin 10r^2`.  Example 6 keeps the
+finite differences: its gradient is unbounded at the line where it jumps, and
+the quarter-cell difference there is bounded by the jump over the step.
 """
 
 from __future__ import annotations
@@ -39,13 +46,31 @@ def _gauss(*c):
     return np.exp(-sum((ci - 0.5) ** 2 for ci in c) / 0.05) + 0.1
 
 
+def _gauss_gradient(p):
+    t = p - 0.5
+    return np.exp(-np.sum(t**2, axis=-1) / 0.05)[..., None] * (-t / 0.025)
+
+
 def _waves(*c):
     r = np.sqrt(sum((ci - 0.5) ** 2 for ci in c))
     return 1.0 / (2.0 + np.cos(8 * np.pi * r))
 
 
+def _waves_gradient(p):
+    # d/dx 1/(2 + cos(8 pi r)) = 8 pi sin(8 pi r) / (2 + cos(8 pi r))^2 * (x - 1/2) / r, and
+    # sin(8 pi r) / r = 8 pi sinc(8 r): no division by r at the centre
+    t = p - 0.5
+    r = np.sqrt(np.sum(t**2, axis=-1))
+    w = 8 * np.pi
+    return ((w * w) * np.sinc(8 * r) / (2.0 + np.cos(w * r)) ** 2)[..., None] * t
+
+
 def _waves3(x, y, z):
     return 0.01 * _waves(x, y, z)
+
+
+def _waves3_gradient(p):
+    return 0.01 * _waves_gradient(p)
 
 
 def _spiral(x, y, z=None):
@@ -55,23 +80,44 @@ def _spiral(x, y, z=None):
     return 2.0 / ((5 * np.sqrt(r2) * np.cos(theta - 10 * r2)) ** 2 + 1) + 1
 
 
+def _spiral_gradient(p):
+    r"""The 2-D spiral's gradient.  With :math:`\phi = 10 r^2`,
+    :math:`r\cos(\theta - \phi) = X\cos\phi + Y\sin\phi =: w` is smooth (the jump of ``arctan2`` across
+    :math:`X < 0, Y = 0` is a multiple of :math:`2\pi`), and :math:`\rho' = 2/(25w^2 + 1) + 1`."""
+    X, Y = p[..., 0] - 0.7, p[..., 1] - 0.5
+    phi = 10 * (X**2 + Y**2)
+    c, s = np.cos(phi), np.sin(phi)
+    w = X * c + Y * s
+    dw_dphi = Y * c - X * s
+    outer = -100 * w / (25 * w**2 + 1) ** 2
+    out = np.empty(p.shape)
+    out[..., 0] = outer * (c + 20 * X * dw_dphi)
+    out[..., 1] = outer * (s + 20 * Y * dw_dphi)
+    return out
+
+
 _LAM = dict(lam=1e3, lam_amp=10.0, lam_damp=0.1, lam_max=1e6)
 
 
 def _make():
     out = {}
+    # exact gradients (the Newton linearisation's drift) for all but Example 6, whose density jumps across the
+    # line x = 0.7, y = 0.5: there the gradient is unbounded and the bounded quarter-cell difference is kept
     spec = [
-        (1, 2, "Gaussian bump", "exp(-((x-0.5)**2 + (y-0.5)**2)/0.05) + 0.1", _gauss, 100.0, None),
-        (2, 2, "periodic rings", "1/(2 + cos(8*pi*sqrt((x-0.5)**2 + (y-0.5)**2)))", _waves, 100.0, None),
-        (3, 2, "spiral", "2/((5*r*cos(theta - 10*r**2))**2 + 1) + 1, r, theta about (0.7, 0.5)", _spiral, 10.0, None),
-        (4, 3, "Gaussian bump", "exp(-((x-0.5)**2 + (y-0.5)**2 + (z-0.5)**2)/0.05) + 0.1", _gauss, 100.0, None),
+        (1, 2, "Gaussian bump", "exp(-((x-0.5)**2 + (y-0.5)**2)/0.05) + 0.1", _gauss, 100.0, None, _gauss_gradient),
+        (2, 2, "periodic rings", "1/(2 + cos(8*pi*sqrt((x-0.5)**2 + (y-0.5)**2)))", _waves, 100.0, None,
+         _waves_gradient),
+        (3, 2, "spiral", "2/((5*r*cos(theta - 10*r**2))**2 + 1) + 1, r, theta about (0.7, 0.5)", _spiral, 10.0, None,
+         _spiral_gradient),
+        (4, 3, "Gaussian bump", "exp(-((x-0.5)**2 + (y-0.5)**2 + (z-0.5)**2)/0.05) + 0.1", _gauss, 100.0, None,
+         _gauss_gradient),
         (5, 3, "periodic shells", "0.01/(2 + cos(8*pi*sqrt((x-0.5)**2 + (y-0.5)**2 + (z-0.5)**2)))", _waves3,
-         100.0, None),
+         100.0, None, _waves3_gradient),
         (6, 3, "spiral", "2/((5*r*cos(theta - 10*r**2))**2 + 1) + 1, r about (0.7, 0.5, 0.3), theta in x-y",
-         _spiral, 10.0, [(0.7,), (0.5,), ()]),
+         _spiral, 10.0, [(0.7,), (0.5,), ()], None),
     ]
-    for number, dim, title, expr, fn, lam_min, bps in spec:
-        dens = Density(fn, dim, name=f"example {number}", breakpoints=bps)
+    for number, dim, title, expr, fn, lam_min, bps, grad in spec:
+        dens = Density(fn, dim, name=f"example {number}", breakpoints=bps, gradient=grad)
         out[number] = Example(number, dim, title, expr, dens, dict(_LAM, lam_min=lam_min))
     return out
 

@@ -28,6 +28,7 @@ diagonal shift), for which both converge robustly.
 from __future__ import annotations
 
 import logging
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -44,6 +45,13 @@ __all__ = ["LinearSolver", "LinearSolverError", "DirectSolver", "MultigridSolver
            "prolongation", "coarsening_levels"]
 
 log = logging.getLogger(__name__)
+
+# numba's OpenMP threads sleep while they wait, unless the user chose otherwise.  Why: with GNU OpenMP's default
+# (spin, then sleep), a parallel loop on a machine whose other cores are busy waits for a descheduled spinning
+# thread; the multicolour cycle (some 20 parallel loops per application at 1025^2) then measured 5x slower than on
+# one thread, with passive waiting as fast as on one thread, and on an idle machine within 5% of spinning
+# (benchmarks/vcycle.py).  libgomp reads this once, when numba first starts its threads; set it before that.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 class LinearSolverError(ArithmeticError):
@@ -66,7 +74,9 @@ class LinearSolver(Protocol):
     name: str
     stats: SolverStats
 
-    def setup(self, matrix: sp.spmatrix) -> Callable[..., np.ndarray]:
+    def setup(self, matrix: sp.spmatrix, preconditioner: sp.spmatrix | None = None) -> Callable[..., np.ndarray]:
+        """Prepare solves with ``matrix``; an iterative solver builds its preconditioner from
+        ``preconditioner`` where one is given (a nearby M-matrix), a direct one ignores it."""
         ...
 
 
@@ -77,7 +87,7 @@ class DirectSolver:
     name: str = "direct"
     stats: SolverStats = field(default_factory=SolverStats)
 
-    def setup(self, matrix):
+    def setup(self, matrix, preconditioner=None):
         t = time.perf_counter()
         lu = spla.splu(sp.csc_matrix(matrix), permc_spec="COLAMD")
         self.stats.setups += 1
@@ -127,6 +137,12 @@ def prolongation(coarse, dim: int | None = None, axes=None) -> sp.csr_matrix:
     return P
 
 
+@lru_cache(maxsize=32)
+def _restriction(coarse, axes) -> sp.csr_matrix:
+    """``prolongation(coarse, axes=axes).T`` as CSR, cached with it (the transpose costs a pass over ``P``)."""
+    return prolongation(coarse, axes=axes).T.tocsr()
+
+
 def coarsening_levels(cells, spacing, coarsest: int = 4) -> list[tuple[tuple[int, ...], tuple[int, ...]]]:
     """The semi-coarsening sequence: per level, the coarse cell counts and the axes halved to reach them.
 
@@ -171,6 +187,28 @@ class MultigridSolver:
         Coarsen an axis while its number of cells is even and half of it at least this.
     maxiter : int
         Most Krylov iterations per solve.
+    reuse : bool
+        Keep the V-cycle of an earlier matrix while it still works (see :meth:`setup`).
+    smoother : {"multicolour", "lexicographic", "pyamg"}
+        The Gauss-Seidel ordering of the compiled cycle, or ``"pyamg"`` for PyAMG's cycle and SciPy's BiCGSTAB
+        (the reference, and what runs without numba anyway).
+    parallel : bool, optional
+        Run the compiled kernels of the large levels on all of numba's threads (default: where there are several).
+
+    Notes
+    -----
+    The first of these that applies builds the V-cycle:
+
+    1. where numba is installed and ``A`` is a stencil of the grid (couplings of neighbours only, as every matrix
+       of :mod:`mkgrid.stencils`), :class:`mkgrid._vcycle.StencilHierarchy`: compiled Galerkin products, the
+       multicolour (parallel) or lexicographic Gauss-Seidel cycle and SciPy's BiCGSTAB algorithm, all compiled;
+    2. where numba is installed, :class:`mkgrid._vcycle.CompiledVCycle` on SciPy's Galerkin products, with SciPy's
+       BiCGSTAB: PyAMG's cycle, compiled;
+    3. PyAMG's cycle (:meth:`_hierarchy`), with SciPy's BiCGSTAB.
+
+    Why the multicolour default: its colour classes are independent, so its sweeps split over threads, and as a
+    smoother it is stronger: 5 BiCGSTAB iterations to 1e-8 on the Newton matrices of ``benchmarks/vcycle.py``
+    where the lexicographic cycle needs 6 to 8.
     """
 
     cells: object
@@ -179,11 +217,39 @@ class MultigridSolver:
     coarsest: int = 4
     maxiter: int = 200
     reuse: bool = True
+    smoother: str = "multicolour"
+    parallel: bool | None = None
     name: str = "multigrid"
     stats: SolverStats = field(default_factory=SolverStats)
     _preconditioner: object = field(default=None, repr=False)
+    _stencil: object = field(default=None, repr=False)
     _built_iterations: float = field(default=float("inf"), repr=False)
     _last_iterations: float = field(default=float("inf"), repr=False)
+
+    def __post_init__(self):
+        if self.smoother not in ("multicolour", "lexicographic", "pyamg"):
+            raise ValueError(f"smoother must be 'multicolour', 'lexicographic' or 'pyamg', got {self.smoother!r}")
+
+    def _grid(self):
+        cells = (int(self.cells),) * self.dim if np.ndim(self.cells) == 0 else tuple(int(c) for c in self.cells)
+        spacing = self.spacing if self.spacing is not None else (1.0,) * len(cells)
+        return cells, coarsening_levels(cells, spacing, self.coarsest)
+
+    def _galerkin_levels(self, A):
+        """``[(A_k, P_k, R_k)]`` per level but the coarsest, and the coarsest matrix: SciPy's products ``R A P``.
+
+        The reference (and the hierarchy of matrices that are no grid stencils); the compiled path builds the same
+        matrices with :func:`mkgrid._vcycle.galerkin` (:class:`mkgrid._vcycle.StencilHierarchy`).
+        """
+        _, sequence = self._grid()
+        levels = []
+        Ak = sp.csr_matrix(A)
+        for coarse, axes in sequence:
+            P, R = prolongation(coarse, axes=axes), _restriction(coarse, axes)
+            levels.append((Ak, P, R))
+            Ak = (R @ Ak @ P).tocsr()
+            Ak.sort_indices()
+        return levels, Ak
 
     def _hierarchy(self, A):
         """PyAMG's hierarchy for ``A`` and whether it is the geometric one (else classical AMG)."""
@@ -191,30 +257,27 @@ class MultigridSolver:
         from pyamg.multilevel import MultilevelSolver
         from pyamg.relaxation.smoothing import change_smoothers
 
-        cells = (int(self.cells),) * self.dim if np.ndim(self.cells) == 0 else tuple(self.cells)
-        spacing = self.spacing if self.spacing is not None else (1.0,) * len(cells)
-        sequence = coarsening_levels(cells, spacing, self.coarsest)
-        if not sequence:
+        if not self._grid()[1]:
             return pyamg.ruge_stuben_solver(sp.csr_matrix(A), max_coarse=500), False
+        matrices, coarse = self._galerkin_levels(A)
         levels = []
-        Ak = sp.csr_matrix(A)
-        for coarse, axes in sequence:
+        for Ak, P, R in matrices:
             lvl = MultilevelSolver.Level()
-            P = prolongation(coarse, axes=axes)
-            lvl.A, lvl.P, lvl.R = Ak, P, P.T.tocsr()
+            lvl.A, lvl.P, lvl.R = Ak, P, R
             levels.append(lvl)
-            Ak = (lvl.R @ Ak @ P).tocsr()
-            Ak.sort_indices()
         last = MultilevelSolver.Level()
-        last.A = Ak
+        last.A = coarse
         levels.append(last)
         ml = MultilevelSolver(levels, coarse_solver="splu")
         # one forward sweep before, one backward sweep after: a symmetric cycle
         change_smoothers(ml, ("gauss_seidel", {"sweep": "forward"}), ("gauss_seidel", {"sweep": "backward"}))
         return ml, True
 
-    def setup(self, matrix):
-        """Prepare solves with ``matrix``.
+    def setup(self, matrix, preconditioner=None):
+        """Prepare solves with ``matrix``; the V-cycle is built from ``preconditioner`` where one is given.
+
+        The Krylov iteration runs on ``matrix`` (the exact Newton derivative, which need not be an M-matrix),
+        the V-cycle's Gauss-Seidel sweeps need an M-matrix: the monotone one beside it.
 
         With ``reuse``, the V-cycle of an earlier matrix (same grid) is kept as
         the preconditioner while it still works: it is rebuilt once a solve
@@ -225,9 +288,14 @@ class MultigridSolver:
         t = time.perf_counter()
         A = sp.csr_matrix(matrix)
         A.sort_indices()
+        if preconditioner is None:
+            B = A
+        else:
+            B = sp.csr_matrix(preconditioner)
+            B.sort_indices()
         stale = self._last_iterations > 2 * self._built_iterations + 2
         if self._preconditioner is None or not self.reuse or stale:
-            self._rebuild(A)
+            self._rebuild(B)
         fresh = [self._built_iterations == float("inf")]
         self.stats.setup_time += time.perf_counter() - t
 
@@ -243,7 +311,7 @@ class MultigridSolver:
             b = np.asarray(rhs, dtype=float)
             x, count, relres, info = self._bicgstab(A, b, x0, rtol)
             if info != 0 and not fresh[0]:
-                self._rebuild(A)
+                self._rebuild(B)
                 fresh[0] = True
                 x, more, relres, info = self._bicgstab(A, b, x0, rtol)
                 count += more
@@ -265,30 +333,37 @@ class MultigridSolver:
         return solve
 
     def _rebuild(self, A):
-        """A fresh V-cycle for ``A``: compiled (:mod:`mkgrid._vcycle`) where numba is installed, else PyAMG's.
+        """A fresh V-cycle for ``A``; which one is the class docstring's list, the first that applies."""
+        self._stencil = self._preconditioner = None
+        cells, sequence = self._grid()
+        if sequence and _compiled_vcycle_available() and self.smoother != "pyamg":
+            from ._vcycle import StencilHierarchy
 
-        Both apply the same arithmetic (the compiled one only sums the coarsest
-        triangular solves in another order); PyAMG's cycle adds its Python
-        overhead per level: 0.77 ms per cycle at 65^2 vertices against 0.23 ms
-        compiled (``benchmarks/vcycle.py``).
-        The classical AMG fallback always runs in PyAMG (its smoothers and coarse
-        solver are PyAMG's defaults, which the compiled cycle does not mirror).
-        """
-        ml, geometric = self._hierarchy(A)
-        self._preconditioner = None
-        if geometric and _compiled_vcycle_available():
+            try:
+                self._stencil = StencilHierarchy(A, cells, sequence, smoother=self.smoother, parallel=self.parallel)
+                self._preconditioner = self._stencil.preconditioner()
+            except ValueError as exc:  # no stencil of this grid (or an empty coarsest column): a CSR hierarchy
+                log.debug("stencil hierarchy not used: %s", exc)
+        if self._preconditioner is None and sequence and _compiled_vcycle_available() and self.smoother != "pyamg":
             from ._vcycle import CompiledVCycle
 
             try:
-                self._preconditioner = CompiledVCycle.from_multilevel(ml)
+                self._preconditioner = CompiledVCycle(*self._galerkin_levels(A))
             except ValueError as exc:  # an empty column on the coarsest grid, which PyAMG's splu handles
                 log.debug("compiled V-cycle not used: %s", exc)
         if self._preconditioner is None:
-            self._preconditioner = ml.aspreconditioner(cycle="V")
+            self._preconditioner = self._hierarchy(A)[0].aspreconditioner(cycle="V")
         self._built_iterations = float("inf")
         self.stats.setups += 1
 
     def _bicgstab(self, A, b, x0, rtol):
+        """``(x, iterations, relative residual, info)``: the compiled BiCGSTAB with the stencil cycle, else SciPy's."""
+        if self._stencil is not None:
+            with np.errstate(all="ignore"):
+                x, count, relres, info = self._stencil.bicgstab(A, b, x0, rtol, self.maxiter)
+            if not (np.isfinite(relres) and np.all(np.isfinite(x))):
+                relres = float("inf")
+            return x, count, relres, info
         count = [0]
 
         def cb(_):

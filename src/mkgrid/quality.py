@@ -1,6 +1,7 @@
 r"""Shape quality of cells and elements: angles, aspect ratio, skewness, signed measure.
 
-Pure NumPy; no file formats (see :mod:`mkgrid.meshes` for those).  All angles
+NumPy (structured grids' cells compiled by :mod:`mkgrid._cellkernels` where numba is installed, the NumPy
+loops kept as the tested reference); no file formats (see :mod:`mkgrid.meshes` for those).  All angles
 are in degrees.
 
 Structured grids (:func:`grid_quality`)
@@ -85,6 +86,7 @@ from itertools import product
 
 import numpy as np
 
+from ._optional import available
 from .errors import InputError, PoorQualityWarning
 from .grid import check_vertices
 
@@ -276,6 +278,22 @@ class CellQuality:
                 "small_angle_cells": self.small_angle_cells}
 
 
+def _grid_quality_numpy(v: np.ndarray):
+    """``(tmin, tmax, inverted, aspect)`` per cell by :func:`_box_kernel`, in batches of rows (the reference)."""
+    cells = tuple(s - 1 for s in v.shape[:-1])
+    row = math.prod(cells[1:])
+    step = max(1, _CHUNK // row)
+    out = {k: [] for k in ("min", "max", "aspect", "inverted")}
+    for i0 in range(0, cells[0], step):
+        tmin, tmax, inverted, aspect = _box_kernel(_grid_corners(v, i0, min(i0 + step, cells[0])))
+        out["min"].append(tmin)
+        out["max"].append(tmax)
+        out["aspect"].append(aspect)
+        out["inverted"].append(inverted)
+    tmin, tmax, aspect, inverted = (np.concatenate(out[k]).reshape(cells) for k in ("min", "max", "aspect", "inverted"))
+    return tmin, tmax, inverted, aspect
+
+
 def grid_quality(vertices) -> CellQuality:
     """Corner angles, aspect ratio, skewness and inversion of every cell of a structured grid.
 
@@ -301,17 +319,12 @@ def grid_quality(vertices) -> CellQuality:
     batches, so memory stays bounded on large 3-D grids.
     """
     v = check_vertices(vertices)
-    cells = tuple(s - 1 for s in v.shape[:-1])
-    row = math.prod(cells[1:])
-    step = max(1, _CHUNK // row)
-    out = {k: [] for k in ("min", "max", "aspect", "inverted")}
-    for i0 in range(0, cells[0], step):
-        tmin, tmax, inverted, aspect = _box_kernel(_grid_corners(v, i0, min(i0 + step, cells[0])))
-        out["min"].append(tmin)
-        out["max"].append(tmax)
-        out["aspect"].append(aspect)
-        out["inverted"].append(inverted)
-    tmin, tmax, aspect, inverted = (np.concatenate(out[k]).reshape(cells) for k in ("min", "max", "aspect", "inverted"))
+    if available("numba"):
+        from ._cellkernels import grid_quality_arrays
+
+        tmin, tmax, inverted, aspect = grid_quality_arrays(v)
+    else:
+        tmin, tmax, inverted, aspect = _grid_quality_numpy(v)
     skew = _skewness(tmin, tmax, 90.0)
     return CellQuality(
         cell_min_angle=tmin, cell_max_angle=tmax, cell_aspect_ratio=aspect, cell_skewness=skew, cell_inverted=inverted,

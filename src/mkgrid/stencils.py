@@ -61,8 +61,8 @@ geometric mean.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from functools import cache, lru_cache
+from dataclasses import dataclass, field
+from functools import cache, cached_property, lru_cache
 
 import numpy as np
 import scipy.sparse as sp
@@ -207,12 +207,15 @@ def operator_coefficients(controls: np.ndarray, h, drift: np.ndarray | None = No
         Coefficients :math:`c` of a first-order term :math:`c\cdot\nabla w`,
         discretised upwind (backward where :math:`c_k>0`, forward where
         :math:`c_k<0`) so that the M-matrix signs are kept.
-    scheme : {"upwind", "hybrid"}
+    scheme : {"upwind", "hybrid", "central"}
         ``"hybrid"`` uses central differences for the drift wherever they keep
         the off-diagonal signs (cell Peclet condition), upwind elsewhere.
         Central differences are the exact derivative of the residual, whose
         :math:`\nabla_h u` is central, so Newton steps built with them converge
-        faster; upwind alone is only :math:`O(h)`-accurate.
+        faster; upwind alone is only :math:`O(h)`-accurate.  ``"central"``
+        uses them everywhere: the exact Jacobian, no longer an M-matrix where
+        the drift is strong (the Newton step's operator, preconditioned by the
+        hybrid one).
 
     Returns
     -------
@@ -251,14 +254,16 @@ def operator_coefficients(controls: np.ndarray, h, drift: np.ndarray | None = No
         centre += 2 * diag_k
     storage[0] = centre
     if drift is not None:
-        if scheme not in ("upwind", "hybrid"):
-            raise ValueError(f"scheme must be 'upwind' or 'hybrid', got {scheme!r}")
+        if scheme not in ("upwind", "hybrid", "central"):
+            raise ValueError(f"scheme must be 'upwind', 'hybrid' or 'central', got {scheme!r}")
         for k in range(d):
             c = np.ascontiguousarray(drift[..., k])
             plus, minus = storage[_axis_slot(k, +1)], storage[_axis_slot(k, -1)]
             half = np.abs(c) / (2 * hs[k])
             if scheme == "hybrid":
                 central = (plus + half <= 0) & (minus + half <= 0)
+            elif scheme == "central":
+                central = np.ones(c.shape, dtype=bool)
             else:
                 central = np.zeros(c.shape, dtype=bool)
             storage[0] += np.where(central, 0.0, 2 * half)
@@ -299,23 +304,56 @@ def monotone_violations(controls: np.ndarray, rtol: float = 1e-10, h=None) -> np
 class StencilPattern:
     """Fixed CSR sparsity of the reflected stencil on one grid.
 
-    The pattern (with reflected columns merged) is built once per grid; every
-    assembly afterwards gathers each CSR entry's first contribution and adds
-    the few further ones that reflection folds into the same column (faces,
-    edges, corners).
+    The pattern (with reflected columns merged, columns sorted within each
+    row) is built once per grid.  :meth:`operator` assembles :math:`L_A`
+    directly into CSR values (compiled, where numba is installed);
+    :meth:`assemble`, the reference, gathers each CSR entry's first
+    contribution from per-offset coefficients and adds the few further ones
+    that reflection folds into the same column (faces, edges, corners).
+
+    ``indptr``, ``indices`` and ``diagonal`` (the position of each row's
+    diagonal entry) are int32 on the compiled path wherever they fit, so that
+    the matrices built on them share them; the maps of :meth:`assemble`
+    (``gather``, ``extra_slot``, ``extra_src``, int64) are built there only
+    when first used.
     """
 
     grid: Grid
     indptr: np.ndarray
     indices: np.ndarray
-    gather: np.ndarray
-    extra_slot: np.ndarray
-    extra_src: np.ndarray
     diagonal: np.ndarray
+    #: ``(gather, extra_slot, extra_src)`` when built with the structure (NumPy builder), else built on demand
+    folds: tuple | None = field(default=None, repr=False)
 
     @property
     def nnz(self) -> int:
         return self.indices.size
+
+    @cached_property
+    def _maps(self) -> tuple:
+        if self.folds is not None:
+            return self.folds
+        from ._assembly import fold_maps
+
+        maps = fold_maps(self.grid.cells, offsets(self.grid.dim), self.indptr)
+        for a in maps:
+            a.setflags(write=False)
+        return maps
+
+    @property
+    def gather(self) -> np.ndarray:
+        """Offset-major flat index (``offset * n + vertex``) of each CSR entry's first contribution."""
+        return self._maps[0]
+
+    @property
+    def extra_slot(self) -> np.ndarray:
+        """CSR entry of each further contribution that reflection folds into an entry."""
+        return self._maps[1]
+
+    @property
+    def extra_src(self) -> np.ndarray:
+        """Offset-major flat index of each further contribution."""
+        return self._maps[2]
 
     def assemble(self, coefficients: np.ndarray) -> sp.csr_matrix:
         """CSR matrix from per-offset coefficients shaped ``grid.shape + (n_offsets,)``."""
@@ -326,48 +364,100 @@ class StencilPattern:
         n = self.grid.size
         return sp.csr_matrix((data, self.indices, self.indptr), shape=(n, n))
 
+    def operator(self, controls: np.ndarray, h, drift: np.ndarray | None = None, scheme: str = "upwind",
+                 shift: float = 0.0, pin: int | None = None, backend: str = "auto") -> sp.csr_matrix:
+        r"""Assembled :math:`L_A` (+ the drift term) + ``shift`` I, the diagonal of row ``pin`` doubled.
+
+        Parameters as :func:`operator_coefficients` (``controls`` shaped
+        ``grid.shape + (d, d)`` or ``(n, d, d)``, ``drift`` likewise); ``pin``
+        is a flat row index or ``None``.  ``backend="numba"`` (or ``"auto"``
+        with numba installed) writes the CSR values in one compiled, parallel
+        pass, with the same rounding as the ``"numpy"`` reference
+        (:func:`operator_coefficients` + :meth:`assemble`, then the shift and
+        the pin), tested to agree.  The compiled matrix shares ``indptr`` and
+        ``indices`` with the pattern (read-only; no copy).
+        """
+        if backend not in ("auto", "numpy", "numba"):
+            raise ValueError(f"backend must be 'auto', 'numpy' or 'numba', got {backend!r}")
+        n, d = self.grid.size, self.grid.dim
+        if backend == "numpy" or (backend == "auto" and not available("numba")):
+            K = self.assemble(operator_coefficients(controls, h, drift, scheme))
+            if shift:
+                K.data[self.diagonal] += shift
+            if pin is not None:
+                K.data[self.diagonal[pin]] *= 2.0
+            return K
+        require("numba")
+        from ._assembly import operator_data
+
+        data = operator_data(self.grid.cells, offsets(d), self.indptr, self.diagonal,
+                             controls.reshape(n, d, d), as_spacing(h, d),
+                             None if drift is None else drift.reshape(n, d), scheme, shift, pin)
+        return self.csr(data)
+
+    def csr(self, data: np.ndarray) -> sp.csr_matrix:
+        """The CSR matrix of values ``data`` (one per entry) on this pattern, sharing its index arrays where
+        their dtype is SciPy's choice (always on the compiled path), flagged sorted and duplicate-free."""
+        n = self.grid.size
+        K = sp.csr_matrix((data, self.indices, self.indptr), shape=(n, n), copy=False)
+        K.has_canonical_format = True
+        return K
+
 
 @lru_cache(maxsize=8)
 def pattern(grid: Grid, backend: str = "auto") -> StencilPattern:
     """The (cached) :class:`StencilPattern` of ``grid``.
 
-    ``backend="numba"`` (or ``"auto"`` with numba installed) builds it in one
-    compiled pass; ``"numpy"`` is the vectorised reference, tested to agree.
+    ``backend="numba"`` (or ``"auto"`` with numba installed) builds it in two
+    compiled, parallel passes (int32 indices wherever they fit); ``"numpy"``
+    is the vectorised reference (int64), tested to agree.
     """
     if backend not in ("auto", "numpy", "numba"):
         raise ValueError(f"backend must be 'auto', 'numpy' or 'numba', got {backend!r}")
+    return _build(grid, backend)
+
+
+def _build(grid, backend: str) -> StencilPattern:
+    """Uncached :func:`pattern`; ``grid`` needs only ``cells``, ``dim`` and ``size``."""
     if backend == "numba" or (backend == "auto" and available("numba")):
         require("numba")
-        from ._kernels import build_pattern
+        from ._assembly import structure
 
-        arrays = build_pattern(np.array(grid.cells, dtype=np.int64), np.array(offsets(grid.dim), dtype=np.int64))
+        arrays = structure(grid.cells, offsets(grid.dim))
         for a in arrays:
             a.setflags(write=False)
         return StencilPattern(grid, *arrays)
-    d, cells = grid.dim, grid.cells
+    indptr, indices, gather, extra_slot, extra_src, diagonal = _numpy_arrays(grid.cells)
+    return StencilPattern(grid, indptr, indices, diagonal, folds=(gather, extra_slot, extra_src))
+
+
+def _numpy_arrays(cells) -> tuple:
+    """The NumPy builder: ``indptr, indices, gather, extra_slot, extra_src, diagonal`` (int64, read-only)."""
+    d, cells = len(cells), tuple(int(c) for c in cells)
     offs = offsets(d)
     n_off = len(offs)
-    nv = grid.size
+    shape = tuple(c + 1 for c in cells)
+    nv = int(np.prod(shape))
     # reflected 1-D index of i + o for o in (-1, 0, 1) along each axis; column = sum of strided parts
     refl = []
     for N in cells:
         i = np.arange(N + 1)
         refl.append({o: np.abs(N - np.abs(N - (i + o))) for o in (-1, 0, 1)})
     strides = [int(np.prod([c + 1 for c in cells[k + 1:]])) for k in range(d)]
-    cols = np.empty((n_off,) + grid.shape, dtype=np.int64)
+    cols = np.empty((n_off,) + shape, dtype=np.int64)
     for j, off in enumerate(offs):
         col = 0
         for k in range(d):
-            shape = [1] * d
-            shape[k] = cells[k] + 1
-            col = col + (refl[k][int(off[k])] * strides[k]).reshape(shape)
+            bshape = [1] * d
+            bshape[k] = cells[k] + 1
+            col = col + (refl[k][int(off[k])] * strides[k]).reshape(bshape)
         cols[j] = col
     cols = cols.reshape(n_off, nv).T
     # interior rows share one column order (offsets sorted by linear index);
     # only rows touching the boundary, where reflection reorders, are sorted
     order = np.empty_like(cols)
     order[:] = np.argsort(offs @ np.array(strides), kind="stable")
-    idx = np.indices(grid.shape).reshape(d, -1)
+    idx = np.indices(shape).reshape(d, -1)
     on_boundary = np.any((idx == 0) | (idx == np.array(cells)[:, None]), axis=0)
     order[on_boundary] = np.argsort(cols[on_boundary], axis=1, kind="stable")
     sc = np.take_along_axis(cols, order, axis=1)
@@ -387,4 +477,4 @@ def pattern(grid: Grid, backend: str = "auto") -> StencilPattern:
     diagonal = indptr[:-1] + pos[np.arange(nv), centre]
     for a in (indptr, indices, gather, extra_slot, extra_src, diagonal):
         a.setflags(write=False)
-    return StencilPattern(grid, indptr, indices, gather, extra_slot, extra_src, diagonal)
+    return indptr, indices, gather, extra_slot, extra_src, diagonal

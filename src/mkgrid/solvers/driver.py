@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import resource
 import time
@@ -38,7 +39,7 @@ def _solve_level(grid: Grid, density: Density, opts, v0: np.ndarray, timer: Time
     multigrid hierarchy survives from one call to the next.
     """
     problem = Problem(grid, density, timer, average=opts.average_density)
-    backend = backend if backend is not None else make_linear_solver(opts.linear_solver, grid)
+    backend = backend if backend is not None else linear_solver(opts.linear_solver, grid)
     out = policy_iteration(problem, opts, v0, backend)
     if out.converged or out.status is Status.MAX_ITERATIONS or not opts.continuation:
         return out, backend
@@ -52,6 +53,21 @@ def _solve_level(grid: Grid, density: Density, opts, v0: np.ndarray, timer: Time
     return cont, backend
 
 
+#: under ``linear_solver="auto"``, 2-D grids of at most this many vertices are solved with sparse LU (its
+#: factorisation reused between Newton steps, :func:`~mkgrid.solvers.newton._null_space_step`): measured on
+#: Example 1's Newton matrices, 17^2 vertices take 1.0 ms to factor and 0.04 ms a solve against 1.4 ms to build
+#: the V-cycle and 0.5 ms a solve; 33^2 4.9 ms to factor against 1.9 ms and 0.7 ms
+DIRECT_MAX_VERTICES = 17**2
+
+
+def linear_solver(name: str, grid: Grid):
+    """The linear solver of a level: :func:`~mkgrid.linalg.make_linear_solver`, but LU on small 2-D grids
+    under ``"auto"`` (:data:`DIRECT_MAX_VERTICES`)."""
+    if name == "auto" and grid.dim == 2 and grid.size <= DIRECT_MAX_VERTICES:
+        name = "direct"
+    return make_linear_solver(name, grid)
+
+
 #: the level N/2 that gives the error estimate is solved to this multiple of its default tolerance: measured,
 #: the estimate is unchanged to 3 digits against the default tolerance (BFO map, N = 32, 128), at 100x it moves 7 %
 ESTIMATE_TOL_FACTOR = 10.0
@@ -61,23 +77,39 @@ def _estimate_tol(grid: Grid) -> float:
     return ESTIMATE_TOL_FACTOR * default_tol(max(grid.cells))
 
 
+#: in 2-D the levels below N/2 are kept only while they have at least this many cells per axis: on small
+#: grids a level's cost is its fixed cost per Newton step, and starting N/2 (solved for the error estimate
+#: anyway) from fewer levels costs fewer steps altogether (measured, Examples 1-3: 32^2 20-28 ms with the levels
+#: 16, 32 against 22-36 ms with 8, 16, 32; 64^2 24-31 ms with 32, 64 against 36-49 ms with 8 ... 64)
+NESTED_MIN_CELLS = 32
+
+
+def _levels(grid: Grid) -> list[Grid]:
+    """The grids of a nested solve, coarsest first: every :meth:`~mkgrid.grid.Grid.coarsened` level in 3-D; in
+    2-D the next coarser one (N/2) and those below it with at least :data:`NESTED_MIN_CELLS` cells per axis."""
+    grids = [grid]
+    while (coarser := grids[-1].coarsened()) is not None:
+        if grid.dim == 2 and len(grids) >= 2 and min(coarser.cells) < NESTED_MIN_CELLS:
+            break
+        grids.append(coarser)
+    return grids[::-1]
+
+
 def _nested_solve(grid: Grid, density: Density, opts, timer: Timer, coarse_history: list, v0=None):
     """Coarse-to-fine Newton: every level starts from the cubic interpolation of the next coarser solution.
 
-    The level below the finest is solved to :data:`ESTIMATE_TOL_FACTOR` times
-    the default tolerance of its size (it gives the error estimate,
-    :func:`_estimate`), the others to ``coarse_tol``.  A level that fails gives the next one no guess
-    (it starts from the identity).
+    The levels are those of :func:`_levels`.  The level below the finest is
+    solved to :data:`ESTIMATE_TOL_FACTOR` times the default tolerance of its
+    size (it gives the error estimate, :func:`_estimate`), the others to
+    ``coarse_tol``.  A level that fails gives the next one no guess (it
+    starts from the identity).
 
     Returns
     -------
     outcome, backend, levels : the finest level's outcome and linear solver, and
     ``(grid, outcome)`` for every level, coarsest first.
     """
-    grids = [grid]
-    while v0 is None and opts.nested and grids[-1].coarsened() is not None:
-        grids.append(grids[-1].coarsened())
-    grids.reverse()
+    grids = _levels(grid) if v0 is None and opts.nested else [grid]
     levels = []
     v = np.zeros(grids[0].shape) if v0 is None else v0
     for i, g in enumerate(grids):
@@ -222,9 +254,10 @@ def solve(density=1, *, n=80, dim: int | None = None, box=None, method: str = "n
     timer = Timer()
     coarse_history: list = []
     t0 = time.perf_counter()
-    out, backend, levels = _run(grid, unit, method, opts, timer, coarse_history, v0=v0)
-    # an estimate of the discretisation error only means something for a solved discrete system
-    estimate = _estimate(grid, unit, opts, timer, levels, out.state.vertices) if out.converged else None
+    with _threads(grid):
+        out, backend, levels = _run(grid, unit, method, opts, timer, coarse_history, v0=v0)
+        # an estimate of the discretisation error only means something for a solved discrete system
+        estimate = _estimate(grid, unit, opts, timer, levels, out.state.vertices) if out.converged else None
     wall = time.perf_counter() - t0
     timings = {"normalisation": t_norm, "startup": t_start, "wall_time": wall}
     return _result(grid, method, opts, unit, out, backend, coarse_history, estimate, timer, timings,
@@ -263,16 +296,27 @@ def _normalised(dens: Density) -> tuple[Density, float]:
     return unit, time.perf_counter() - t0
 
 
+def _threads(grid: Grid):
+    """One thread for numba's parallel kernels on small grids (:func:`mkgrid._evaluate.single_threaded`)."""
+    if not available("numba"):
+        return contextlib.nullcontext()
+    from .._evaluate import single_threaded
+
+    return single_threaded(grid.size)
+
+
 def _startup() -> float:
     """Import PyAMG and load the compiled kernels (start-up, not solve time); the seconds it took."""
     t0 = time.perf_counter()
     preload()
     if available("numba"):
+        from .._evaluate import warm_up as warm_up_evaluate
         from .._kernels import warm_up
         from .._vcycle import warm_up as warm_up_vcycle
 
         warm_up()
         warm_up_vcycle()
+        warm_up_evaluate()
     return time.perf_counter() - t0
 
 

@@ -63,10 +63,11 @@ def _grid(shape_or_grid, d: int) -> Grid:
     return Grid(tuple(int(c) - 1 for c in shape_or_grid[:d]), d)
 
 
-def _refine_one_sided(w: np.ndarray) -> np.ndarray:
-    """4-point cubic interpolation to the midpoints, one-sided in the first and last interval (no reflection)."""
+def _refine_one_sided(w: np.ndarray, axes: int | None = None) -> np.ndarray:
+    """4-point cubic interpolation to the midpoints, one-sided in the first and last interval (no reflection),
+    along the first ``axes`` axes (default all)."""
     out = w
-    for axis in range(w.ndim):
+    for axis in range(w.ndim if axes is None else axes):
         a = np.moveaxis(out, axis, 0)
         n = a.shape[0]
         mid = np.empty((n - 1,) + a.shape[1:])
@@ -77,6 +78,13 @@ def _refine_one_sided(w: np.ndarray) -> np.ndarray:
         fine[0::2], fine[1::2] = a, mid
         out = np.moveaxis(fine, 0, axis)
     return out
+
+
+def _axis(x: np.ndarray, k: int, d: int) -> np.ndarray:
+    """The 1-D coordinates ``x`` of axis ``k`` shaped to broadcast over a ``d``-dimensional vertex field."""
+    shape = [1] * d
+    shape[k] = x.size
+    return x.reshape(shape)
 
 
 def interpolate_map(coarse: np.ndarray, n, coarse_grid: Grid | None = None) -> np.ndarray:
@@ -98,10 +106,16 @@ def interpolate_map(coarse: np.ndarray, n, coarse_grid: Grid | None = None) -> n
     d = coarse.shape[-1]
     cg = _grid(coarse.shape if coarse_grid is None else coarse_grid, d)
     fg = n if isinstance(n, Grid) else Grid(int(n), d, cg.box)
-    displacement = coarse - cg.points
     if all(f == 2 * c and c >= 3 for f, c in zip(fg.cells, cg.cells)):
-        out = [_refine_one_sided(displacement[..., k]) for k in range(d)]
-        return fg.points + np.stack(out, axis=-1)
+        # every component at once (the same arithmetic per component); the points from the 1-D coordinates
+        displacement = np.array(coarse, dtype=float)
+        for k in range(d):
+            displacement[..., k] -= _axis(cg.coordinates[k], k, d)
+        out = _refine_one_sided(displacement, axes=d)
+        for k in range(d):
+            out[..., k] += _axis(fg.coordinates[k], k, d)
+        return out
+    displacement = coarse - cg.points
     from scipy.interpolate import RegularGridInterpolator
 
     method = "cubic" if min(cg.cells) >= 3 else "linear"

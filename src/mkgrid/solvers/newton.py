@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import logging
+import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -50,7 +52,7 @@ def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, back
     kappa = float(np.mean(st.value))
     history = []
     fevals = nonmonotone = 0
-    y2 = None
+    carry = _Carry()
     for it in range(opts.maxiter + 1):
         r = st.value - kappa
         res_max = float(np.max(np.abs(r)))
@@ -73,11 +75,9 @@ def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, back
                            f"{opts.tol:.1e} after {it} iterations")
         if not opts.line_search and rec.residual > DIVERGENCE_GROWTH * history[0].residual:
             return outcome(Status.DIVERGED, f"the residual grew to {rec.residual:.2e} at iteration {it}")
-        # Eisenstat-Walker-type forcing: loose far from the solution, never
-        # tighter than what the stopping test needs
-        rtol = min(1e-2, max(res_max**2, 0.1 * opts.tol / res_max, 1e-10))
+        rtol = _forcing(res_max, opts.tol)
         try:
-            dv, dk, y2 = _null_space_step(problem, st, opts, backend, -r.ravel(), rtol, y2)
+            dv, dk, carry = _null_space_step(problem, st, opts, backend, -r.ravel(), rtol, carry)
         except LinearSolverError as e:
             return outcome(Status.LINEAR_SOLVER_FAILED, f"iteration {it + 1}: {e}")
         if not (np.all(np.isfinite(dv)) and np.isfinite(dk)):
@@ -120,15 +120,74 @@ def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, back
                    f"> tol = {opts.tol:.1e}", opts.maxiter, fevals, history)
 
 
+def _forcing(res_max: float, tol: float) -> float:
+    """The relative tolerance of a Newton step's linear solve: Eisenstat-Walker-type forcing, loose far from the
+    solution, never tighter than what the stopping test needs."""
+    return min(1e-2, max(res_max**2, 0.1 * tol / res_max, 1e-10))
+
+
 #: shift of the multigrid variant of the null-space step (operator scale: the
 #: smallest non-zero eigenvalue of L_A is about pi^2/d ~ 3)
 NULL_SPACE_SHIFT = 1e-3
 
 
-def _null_space_step(problem: Problem, st: State, opts, backend, rhs, rtol, y2):
+#: a factorisation from an earlier Newton step on the same grid is reused as the preconditioner of at most this
+#: many Richardson iterations (each one product with the new matrix and one solve with the old factors) ...
+REUSE_ITERATIONS = 8
+#: ... while each reduces the residual by at least this factor, and while the iterations still needed at the
+#: observed rate are predicted to cost less than the factorisation did; else the new matrix is factored
+REUSE_CONTRACTION = 0.5
+
+
+@dataclass
+class _Carry:
+    """What one Newton step hands the next on the same grid: the last factorisation (direct backend) and the
+    seconds it took."""
+
+    solve: object = None
+    setup_time: float = 0.0
+
+
+def _refine(K, solve, B: np.ndarray, rtol: float, budget: float = float("inf")):
+    """Richardson iteration on ``K X = B`` preconditioned by an earlier factorisation ``solve``; ``None``
+    where it does not reach ``rtol`` (relative, per column) within :data:`REUSE_ITERATIONS` iterations each
+    contracting by :data:`REUSE_CONTRACTION`, or where the iterations still needed would take longer than
+    ``budget`` seconds (what a new factorisation costs)."""
+    t0 = time.perf_counter()
+    norm_b = np.sqrt(np.sum(B * B, axis=0))
+    norm_b[norm_b == 0] = 1.0
+    X = solve(B)
+    previous = 1.0  # the first residual, (I - K M^-1) B, is the rate itself
+    for k in range(REUSE_ITERATIONS):
+        R = B - K @ X
+        rel = float(np.max(np.sqrt(np.sum(R * R, axis=0)) / norm_b))
+        if rel <= rtol:
+            return X
+        rate = rel / previous
+        if not rate <= REUSE_CONTRACTION:
+            return None
+        needed = math.ceil(math.log(rtol / rel) / math.log(rate))
+        if needed * (time.perf_counter() - t0) / (k + 1) > budget:
+            return None
+        previous = rel
+        X += solve(R)
+    return None
+
+
+def _null_space_step(problem: Problem, st: State, opts, backend, rhs, rtol, carry=None):
     r"""Solve :math:`K\,\delta v - \delta\kappa\,\mathbf 1 = \kappa - \mu` for :math:`(\delta v, \delta\kappa)`.
 
-    Direct backend: exactly, by pinning (two solves with one factorisation).
+    Returns ``dv, dk`` and what the next step on the same grid takes as ``carry``.
+
+    With the density linearised, :math:`K` is the exact derivative of the residual
+    (:meth:`~mkgrid.solvers.problem.Problem.newton_matrices`): factored as it is by the direct backend; the
+    multigrid backend's V-cycle is built from the monotone matrix beside it, the Krylov iteration runs on
+    :math:`K`, and where that fails the monotone matrix gives the step.
+
+    Direct backend: by pinning (two solves with one factorisation, both right-hand sides at once).  The
+    factorisation of an earlier step is kept: the next step first tries it as the preconditioner of a few
+    Richardson iterations to the forcing tolerance ``rtol`` (:func:`_refine`), and factors its own matrix
+    only where they do not converge fast.
     Multigrid backend: with the shifted :math:`K_\varepsilon = K + \varepsilon I`,
     whose near-null vector is exactly :math:`\mathbf 1` (represented on every
     grid level, unlike the pinned matrix's, so the V-cycle keeps its speed):
@@ -137,18 +196,42 @@ def _null_space_step(problem: Problem, st: State, opts, backend, rhs, rtol, y2):
     :math:`\varepsilon(y - \bar y\mathbf 1)`, a relative error of about
     :math:`\varepsilon/\lambda_1 \approx 3\cdot10^{-4}` (an inexact Newton step).
     """
+    carry = carry if isinstance(carry, _Carry) else _Carry()
     exact = backend.name == "direct"
-    K = problem.matrix(st, drift=opts.linearize_density, pin=exact, shift=0.0 if exact else NULL_SPACE_SHIFT)
+    shift = 0.0 if exact else NULL_SPACE_SHIFT
+    if opts.linearize_density:
+        K, M = problem.newton_matrices(st, pin=exact, shift=shift)
+    else:
+        K, M = problem.matrix(st, pin=exact, shift=shift), None
+    if exact:
+        B = np.empty((rhs.size, 2))
+        B[:, 0], B[:, 1] = rhs, 1.0
+        t = time.perf_counter()
+        Y = _refine(K, carry.solve, B, rtol, carry.setup_time) if carry.solve is not None else None
+        problem.timer.solve += time.perf_counter() - t
+        if Y is None:
+            t = time.perf_counter()
+            carry.solve = backend.setup(K)
+            carry.setup_time = time.perf_counter() - t
+            problem.timer.setup += carry.setup_time
+            t = time.perf_counter()
+            Y = carry.solve(B)
+            problem.timer.solve += time.perf_counter() - t
+        y1, y2 = Y[:, 0], Y[:, 1]
+        dk = -y1[problem.pin] / y2[problem.pin]
+        return y1 + dk * y2, dk, carry
     t = time.perf_counter()
-    solve = backend.setup(K)
+    solve = backend.setup(K, preconditioner=M)
     problem.timer.setup += time.perf_counter() - t
     t = time.perf_counter()
-    y1 = solve(rhs, rtol=rtol)
-    if exact:
-        y2 = solve(np.ones_like(rhs), x0=y2, rtol=rtol)
+    try:
+        y1 = solve(rhs, rtol=rtol)
+    except LinearSolverError as e:
+        if M is None:
+            raise
+        # the exact derivative is no M-matrix where the drift is strong: the monotone matrix still gives a step
+        log.info("cells %s: the exact Newton matrix failed (%s); the monotone one instead", problem.grid.cells, e)
+        y1 = backend.setup(M)(rhs, rtol=rtol)
     problem.timer.solve += time.perf_counter() - t
-    if exact:
-        dk = -y1[problem.pin] / y2[problem.pin]
-        return y1 + dk * y2, dk, y2
     mean = float(np.mean(y1))
-    return y1 - mean, -NULL_SPACE_SHIFT * mean, None
+    return y1 - mean, -NULL_SPACE_SHIFT * mean, carry

@@ -43,7 +43,8 @@ class NewtonOptions:
     nested : bool
         Coarse-to-fine: start from the cubic interpolation of the solution on
         the grid with half the cells (recursively, while ``n`` is even and
-        at least 16).
+        at least 16; in 2-D only down to 32 cells below the grid with half
+        the cells, which starts from the identity on smaller grids).
     line_search : bool
         Backtrack on the RMS residual.
     linear_solver : str

@@ -2,16 +2,23 @@
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
-from ..averaging import DualCellAverage, extended_density, extended_gradient
+from ..averaging import GRADIENT_STEP, DualCellAverage, extended_density, extended_gradient
 from ..controls import ControlField, optimal_controls
 from ..density import Density
-from ..grid import Grid
-from ..stencils import gradient, monotone_violations, operator_coefficients, pattern, second_differences
+from ..grid import Grid, axis_scales
+from ..stencils import gradient, monotone_violations, pattern, second_differences
+
+try:  # the compiled, serial evaluation (mkgrid._evaluate) where numba is installed
+    from .. import _evaluate
+except ImportError:  # pragma: no cover - numba is a dependency
+    _evaluate = None
 
 __all__ = ["State", "Timer", "Problem", "NonFiniteIterate", "rms"]
 
@@ -43,6 +50,31 @@ class Timer:
     solve: float = 0.0
 
 
+@dataclass(frozen=True)
+class _GridConstants:
+    """What a :class:`Problem` needs of its grid beyond the grid itself, computed once per grid (cells and box)."""
+
+    pin: int
+    coordinates: tuple
+    normal_masks: list
+    normal: np.ndarray
+    scale2: np.ndarray
+    scaled: bool
+    constants: tuple | None
+
+
+@lru_cache(maxsize=16)
+def _grid_constants(grid: Grid) -> _GridConstants:
+    s = axis_scales(grid.spacing)  # the scaling of monotone_violations on unequal cells
+    return _GridConstants(
+        pin=int(np.ravel_multi_index(tuple(c // 2 for c in grid.cells), grid.shape)),
+        coordinates=tuple(np.array(x) for x in grid.coordinates),
+        normal_masks=[np.asarray(grid.boundary_normal_mask(k)) for k in range(grid.dim)],
+        normal=np.stack([grid.boundary_normal_mask(k).reshape(-1) for k in range(grid.dim)], axis=-1),
+        scale2=np.multiply.outer(s, s), scaled=not np.allclose(s, 1.0, rtol=0, atol=1e-15),
+        constants=None if _evaluate is None else _evaluate.spacing_constants(grid.spacing))
+
+
 class Problem:
     r"""Grid, unit-mass density and the fixed stencil pattern.
 
@@ -63,17 +95,18 @@ class Problem:
         self.density = density
         self.pattern = pattern(grid)
         self.timer = timer or Timer()
-        self.pin = int(np.ravel_multi_index(tuple(c // 2 for c in grid.cells), grid.shape))
         self.averager = DualCellAverage(grid, density) if average else None
+        c = _grid_constants(grid)
+        self.pin, self._coordinates, self._normal_masks, self._normal, self._scale2, self._scaled = (
+            c.pin, c.coordinates, c.normal_masks, c.normal, c.scale2, c.scaled)
+        # the compiled evaluation's denominators, and whether its controls run serial (small grids)
+        self._constants = c.constants
+        self._serial = _evaluate is not None and grid.size < _evaluate.SERIAL_BELOW
 
     def evaluate(self, v: np.ndarray) -> State:
         r"""The discrete HJB value :math:`\mu` and the optimal controls at potential ``v``."""
         t = time.perf_counter()
-        h = self.grid.spacing
-        if not np.all(np.isfinite(v)):
-            raise NonFiniteIterate("the potential has non-finite values")
-        vertices = self.grid.points + gradient(v, h)
-        diag, cp, cm = second_differences(v, h)
+        vertices, diag, cp, cm = self._differences(v)
         dual = None
         if self.averager is not None:
             dual = self.averager(vertices, (diag, cp, cm))
@@ -82,9 +115,23 @@ class Problem:
             rho = extended_density(self.density, vertices)
         if not np.all(np.isfinite(rho) & (rho > 0)):
             self.density.check_values(rho, vertices, " (near a moved vertex)")
-        field = optimal_controls(diag, cp, cm, 1.0 / rho)
+        f = 1.0 / rho
+        field = _evaluate.controls(diag, cp, cm, f) if self._serial else optimal_controls(diag, cp, cm, f)
         self.timer.controls += time.perf_counter() - t
         return State(v, vertices, field, rho, dual)
+
+    def _differences(self, v: np.ndarray):
+        """Moved vertices and the second differences of ``v`` (:func:`~mkgrid.stencils.gradient`,
+        :func:`~mkgrid.stencils.second_differences`; compiled in one pass where numba is installed)."""
+        if self._constants is None:
+            if not np.all(np.isfinite(v)):
+                raise NonFiniteIterate("the potential has non-finite values")
+            h = self.grid.spacing
+            return (self.grid.points + gradient(v, h), *second_differences(v, h))
+        out = _evaluate.differences(np.require(v, float, ("C", "W")), self._coordinates, self._constants)
+        if out is None:
+            raise NonFiniteIterate("the potential has non-finite values")
+        return out
 
     def _linearisation(self, state: State):
         r"""Drift :math:`-\beta` and control correction :math:`C`: the dependence of :math:`\bar\rho` on
@@ -98,18 +145,19 @@ class Problem:
         """
         grid = self.grid
         weight = state.field.source / grid.dim / state.rho
+        if self.averager is not None and state.dual.weights is not None:
+            beta, c = self.averager.drift(state.vertices, state.dual, weight, self._normal)
+            return beta.reshape(grid.shape + (grid.dim,)), (state.dual.screened, c)
         if self.averager is not None:
             grad, dH = self.averager.derivatives(state.vertices, state.dual)
             rows = state.dual.screened
             C = (rows, weight.reshape(-1)[rows, None, None] * 0.5 * (dH + np.swapaxes(dH, -1, -2)))
         else:
-            # a quarter-cell central difference: accurate for smooth densities
-            # and bounded by ~jump/h where the density jumps (Example 6)
-            grad = extended_gradient(self.density, state.vertices, grid.spacing / 4)
+            grad = extended_gradient(self.density, state.vertices, grid.spacing * GRADIENT_STEP)
             C = None
         beta = weight[..., None] * grad
-        for k in range(grid.dim):
-            beta[..., k] = np.where(grid.boundary_normal_mask(k), 0.0, beta[..., k])
+        for k, mask in enumerate(self._normal_masks):
+            beta[..., k][mask] = 0.0
         return -beta, C
 
     def _monotone_sum(self, A: np.ndarray, C) -> np.ndarray:
@@ -119,6 +167,13 @@ class Problem:
         """
         if C is None or C[0].size == 0:
             return A
+        where, c = C
+        if self._constants is not None:
+            return _evaluate.monotone_sum(A, where, c, self._scale2, self._scaled)
+        return self._monotone_sum_numpy(A, C)
+
+    def _monotone_sum_numpy(self, A: np.ndarray, C) -> np.ndarray:
+        """:meth:`_monotone_sum` with NumPy: the reference of the compiled :func:`mkgrid._evaluate.monotone_sum`."""
         where, c = C
         d = A.shape[-1]
         out = A.copy()
@@ -134,21 +189,50 @@ class Problem:
         return out
 
     def matrix(self, state: State, *, drift: bool = False, shift: float = 0.0, pin: bool = False):
-        """Assembled :math:`L_A` (+ the density linearisation) + ``shift`` I; ``pin`` doubles the pinned diagonal."""
+        """Assembled :math:`L_A` (+ the density linearisation) + ``shift`` I; ``pin`` doubles the pinned diagonal.
+
+        The monotone matrix (an M-matrix): the hybrid drift and the control correction scaled back where they
+        would break the stencil's monotonicity.  :meth:`newton_matrices` gives the exact derivative beside it.
+        """
         t = time.perf_counter()
         c, controls = None, state.field.controls
         if drift:
             c, C = self._linearisation(state)
             controls = self._monotone_sum(controls, C)
-        coef = operator_coefficients(controls, self.grid.spacing, c, scheme="hybrid")
-        K = self.pattern.assemble(coef)
-        if shift:
-            K.data[self.pattern.diagonal] += shift
-        if pin:
-            K.data[self.pattern.diagonal[self.pin]] *= 2.0
+        # one compiled pass into the CSR values where numba is installed (the index arrays shared with the
+        # pattern, read-only), else operator_coefficients + StencilPattern.assemble: the same matrix
+        K = self.pattern.operator(controls, self.grid.spacing, c, scheme="hybrid", shift=shift,
+                                  pin=self.pin if pin else None)
         self.timer.assembly += time.perf_counter() - t
         return K
 
+    def newton_matrices(self, state: State, *, shift: float = 0.0, pin: bool = False):
+        r"""The exact derivative of the residual, and the monotone matrix to precondition it with.
+
+        Returns ``(K, M)``: :math:`K = L_{A+C} - \beta\cdot\nabla_h` with the control correction :math:`C` in
+        full and the drift by central differences (the residual's :math:`\nabla_h u` is central), and
+        :math:`M` the M-matrix of :meth:`matrix` (hybrid drift, :math:`C` scaled back to keep the stencil
+        monotone), or ``None`` where the two coincide.  Why: where the drift is strong or the correction
+        large (a density varying within a cell, Example 6's line), :math:`M` is only an approximation of the
+        derivative and Newton converges linearly (measured: 7 steps at 40³ with rate ~0.17, the slow residual
+        on 5 vertices next to the line); with :math:`K` 5.  The multigrid V-cycle needs :math:`M`'s signs, the
+        Krylov iteration does not.
+        """
+        t = time.perf_counter()
+        c, C = self._linearisation(state)
+        controls = state.field.controls
+        h, row = self.grid.spacing, self.pin if pin else None
+        M = self.pattern.operator(self._monotone_sum(controls, C), h, c, scheme="hybrid", shift=shift, pin=row)
+        full = controls
+        if C is not None and C[0].size:
+            d = self.grid.dim
+            full = controls.copy()
+            full.reshape(-1, d, d)[C[0]] += C[1]
+        K = self.pattern.operator(full, h, c, scheme="central", shift=shift, pin=row)
+        self.timer.assembly += time.perf_counter() - t
+        return K, (None if np.array_equal(K.data, M.data) else M)
+
 
 def rms(x) -> float:
-    return float(np.sqrt(np.mean(np.square(x))))
+    x = np.asarray(x)
+    return math.sqrt(float(np.square(x).sum()) / x.size)  # np.mean's sum, without its overhead

@@ -1,0 +1,534 @@
+r"""Compiled (numba) kernels of one evaluation of the discrete system, serial, for the Newton iteration.
+
+:func:`differences` computes in one pass what :func:`mkgrid.stencils.gradient`
+and :func:`mkgrid.stencils.second_differences` compute with NumPy (the tested
+references) -- the moved vertices :math:`x + \nabla_h v`, :math:`D_{kk}v` and
+the two cross differences of every pair, with even reflection across the
+faces -- in the same arithmetic order, so the results are equal to the last
+bit.  :func:`controls` is :func:`mkgrid.controls.optimal_controls` (in 2-D
+the closed form of :func:`mkgrid._kernels.optimal_controls_2d`, in 3-D its
+per-vertex :func:`mkgrid._kernels._vertex`) plus the source term
+:math:`d(\det A\,f)^{1/d}`.  :func:`screen`, :func:`gauss_points`,
+:func:`blend` and :func:`drift` are the dual-cell averaging of
+:mod:`mkgrid.averaging` and its linearisation, :func:`monotone_sum` the
+monotone control correction of :class:`mkgrid.solvers.problem.Problem`, each
+against its NumPy code there (``tests/test_evaluate.py``).  Every kernel is
+one call per evaluation: on small grids the cost of a Newton step is the
+number of Python-level operations, not the arithmetic.
+
+Why serial: on small grids the work of a call is tens of microseconds, and a
+parallel region's start and barrier cost more than that; on a machine whose
+cores are shared (here: 2 cores, other processes running) a parallel region
+waits for a descheduled worker thread for up to a scheduler time slice --
+measured, 32² solves took 160-220 ms instead of 35 ms with the parallel
+controls kernel while another process kept one core busy, and one thread was
+faster at every size up to 128².  So grids of fewer than :data:`SERIAL_BELOW`
+vertices (up to 198² cells in 2-D, 33³ in 3-D) use the serial kernels, and
+:func:`single_threaded` runs the other parallel kernels (assembly) of their
+solves on one thread.
+
+Imported only when numba is installed.
+"""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from itertools import product
+
+import numba
+import numpy as np
+from numba import njit
+
+from ._kernels import _vertex
+
+__all__ = ["differences", "controls", "screen", "monotone_sum", "gauss_points", "inside", "blend", "drift",
+           "single_threaded", "SERIAL_BELOW", "warm_up"]
+
+#: grids with fewer vertices than this run the serial kernels (Problem.evaluate) and their solves on one thread
+SERIAL_BELOW = 40_000
+
+_JIT = {"cache": True, "nogil": True}
+
+
+@njit(**_JIT)
+def _reflect(i, n):
+    if i < 0:
+        return -i
+    if i > n:
+        return 2 * n - i
+    return i
+
+
+@njit(**_JIT)
+def _differences_2d(v, x0, x1, h2, g2, c2, vertices, diag, cp, cm):
+    n0, n1 = v.shape[0] - 1, v.shape[1] - 1
+    finite = True
+    for i in range(n0 + 1):
+        im, ip = _reflect(i - 1, n0), _reflect(i + 1, n0)
+        for j in range(n1 + 1):
+            jm, jp = _reflect(j - 1, n1), _reflect(j + 1, n1)
+            c = v[i, j]
+            if not np.isfinite(c):
+                finite = False
+            s0 = v[ip, j] + v[im, j]
+            s1 = v[i, jp] + v[i, jm]
+            vertices[i, j, 0] = x0[i] + (v[ip, j] - v[im, j]) / g2[0]
+            vertices[i, j, 1] = x1[j] + (v[i, jp] - v[i, jm]) / g2[1]
+            diag[i, j, 0] = (s0 - 2 * c) / h2[0]
+            diag[i, j, 1] = (s1 - 2 * c) / h2[1]
+            a = v[ip, jp] + v[im, jm]
+            b = v[ip, jm] + v[im, jp]
+            cp[i, j, 0] = (2 * c + a - s0 - s1) / c2[0]
+            cm[i, j, 0] = (-2 * c - b + s0 + s1) / c2[0]
+    return finite
+
+
+@njit(**_JIT)
+def _differences_3d(v, x0, x1, x2, h2, g2, c2, vertices, diag, cp, cm):
+    n0, n1, n2 = v.shape[0] - 1, v.shape[1] - 1, v.shape[2] - 1
+    finite = True
+    for i in range(n0 + 1):
+        im, ip = _reflect(i - 1, n0), _reflect(i + 1, n0)
+        for j in range(n1 + 1):
+            jm, jp = _reflect(j - 1, n1), _reflect(j + 1, n1)
+            for k in range(n2 + 1):
+                km, kp = _reflect(k - 1, n2), _reflect(k + 1, n2)
+                c = v[i, j, k]
+                if not np.isfinite(c):
+                    finite = False
+                s0 = v[ip, j, k] + v[im, j, k]
+                s1 = v[i, jp, k] + v[i, jm, k]
+                s2 = v[i, j, kp] + v[i, j, km]
+                vertices[i, j, k, 0] = x0[i] + (v[ip, j, k] - v[im, j, k]) / g2[0]
+                vertices[i, j, k, 1] = x1[j] + (v[i, jp, k] - v[i, jm, k]) / g2[1]
+                vertices[i, j, k, 2] = x2[k] + (v[i, j, kp] - v[i, j, km]) / g2[2]
+                diag[i, j, k, 0] = (s0 - 2 * c) / h2[0]
+                diag[i, j, k, 1] = (s1 - 2 * c) / h2[1]
+                diag[i, j, k, 2] = (s2 - 2 * c) / h2[2]
+                # pairs (0, 1), (0, 2), (1, 2)
+                a = v[ip, jp, k] + v[im, jm, k]
+                b = v[ip, jm, k] + v[im, jp, k]
+                cp[i, j, k, 0] = (2 * c + a - s0 - s1) / c2[0]
+                cm[i, j, k, 0] = (-2 * c - b + s0 + s1) / c2[0]
+                a = v[ip, j, kp] + v[im, j, km]
+                b = v[ip, j, km] + v[im, j, kp]
+                cp[i, j, k, 1] = (2 * c + a - s0 - s2) / c2[1]
+                cm[i, j, k, 1] = (-2 * c - b + s0 + s2) / c2[1]
+                a = v[i, jp, kp] + v[i, jm, km]
+                b = v[i, jp, km] + v[i, jm, kp]
+                cp[i, j, k, 2] = (2 * c + a - s1 - s2) / c2[2]
+                cm[i, j, k, 2] = (-2 * c - b + s1 + s2) / c2[2]
+    return finite
+
+
+def spacing_constants(h) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The denominators of the differences, computed as :mod:`mkgrid.stencils` computes them:
+    ``h_k**2``, ``2 h_k`` and ``2 h_k h_l`` (pairs ``k < l``)."""
+    hs = np.asarray(h, dtype=float)
+    d = hs.size
+    h2 = np.array([hs[k] ** 2 for k in range(d)])
+    g2 = np.array([2 * hs[k] for k in range(d)])
+    c2 = np.array([2 * hs[k] * hs[l] for k in range(d) for l in range(k + 1, d)])
+    return h2, g2, c2
+
+
+def differences(v: np.ndarray, coordinates, constants):
+    """Moved vertices, ``diag``, ``cross_plus``, ``cross_minus`` of a potential ``v`` (C-contiguous floats),
+    or ``None`` where ``v`` is not finite.
+
+    ``coordinates`` are the grid's 1-D vertex coordinates, ``constants`` the
+    result of :func:`spacing_constants` for its spacing.
+    """
+    d = v.ndim
+    P = d * (d - 1) // 2
+    vertices = np.empty(v.shape + (d,))
+    diag = np.empty(v.shape + (d,))
+    cp = np.empty(v.shape + (P,))
+    cm = np.empty(v.shape + (P,))
+    if d == 2:
+        ok = _differences_2d(v, coordinates[0], coordinates[1], *constants, vertices, diag, cp, cm)
+    else:
+        ok = _differences_3d(v, coordinates[0], coordinates[1], coordinates[2], *constants, vertices, diag, cp, cm)
+    return (vertices, diag, cp, cm) if ok else None
+
+
+@njit(**_JIT)
+def _controls_2d(diag, cp, cm, f, sign_tol, value, controls, hess, constrained, source):
+    # the closed form of _kernels.optimal_controls_2d, one vertex after the other, and the source term
+    for i in range(f.shape[0]):
+        a, c = 1.0 + diag[i, 0], 1.0 + diag[i, 1]
+        best = -np.inf
+        bb = 0.0
+        sg = 0
+        for s in (1, -1):
+            b = cp[i, 0] if s > 0 else cm[i, 0]
+            mu = -0.5 * (a + c) + np.sqrt((0.5 * (a - c)) ** 2 + b * b + f[i])
+            t = a + c + 2.0 * mu
+            if s * (-b) >= -sign_tol * t and mu > best:
+                best, bb, sg = mu, b, s
+        if sg == 0:
+            bb = 0.0
+            best = -0.5 * (a + c) + np.sqrt((0.5 * (a - c)) ** 2 + f[i])
+            constrained[i] = True
+        else:
+            constrained[i] = False
+        t = a + c + 2.0 * best
+        a12 = -bb / t
+        if sg * a12 < 0:
+            a12 = 0.0
+        a11 = (c + best) / t
+        a22 = (a + best) / t
+        controls[i, 0, 0] = a11
+        controls[i, 1, 1] = a22
+        controls[i, 0, 1] = controls[i, 1, 0] = a12
+        hess[i, 0, 0], hess[i, 1, 1] = a, c
+        hess[i, 0, 1] = hess[i, 1, 0] = bb
+        value[i] = best
+        det = (a11 * a22 - a12 * a12) * f[i]
+        source[i] = 2 * np.sqrt(det if det > 0.0 else 0.0)
+
+
+@njit(**_JIT)
+def _controls_3d(diag, cp, cm, f, sign_tol, combos, faces, value, controls, hess, constrained, source):
+    A = np.empty((3, 3))
+    H = np.empty((3, 3))
+    mus = np.empty(8)
+    oks = np.empty(8, dtype=np.bool_)
+    for i in range(f.shape[0]):
+        controls[i, :, :] = 0.0
+        hess[i, :, :] = 0.0
+        value[i], constrained[i] = _vertex(diag[i], cp[i], cm[i], f[i], sign_tol, combos, faces, A, H,
+                                           controls[i], hess[i], mus, oks)
+        M = controls[i]
+        det = (M[0, 0] * (M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1])
+               - M[0, 1] * (M[1, 0] * M[2, 2] - M[1, 2] * M[2, 0])
+               + M[0, 2] * (M[1, 0] * M[2, 1] - M[1, 1] * M[2, 0])) * f[i]
+        source[i] = 3 * (det if det > 0.0 else 0.0) ** (1.0 / 3.0)
+
+
+_COMBOS = np.array(list(product((1, -1), repeat=3)), dtype=np.int64)
+_FACES = np.array([sg for sg in product((1, -1, 0), repeat=3) if 0 in sg], dtype=np.int64)
+
+
+def controls(diag: np.ndarray, cp: np.ndarray, cm: np.ndarray, f: np.ndarray, sign_tol: float = 1e-12):
+    """:func:`mkgrid.controls.optimal_controls` (a :class:`~mkgrid.controls.ControlField`), serial."""
+    from .controls import ControlField
+
+    shape = f.shape
+    d = diag.shape[-1]
+    n = f.size
+    args = [np.ascontiguousarray(a.reshape(n, a.shape[-1])) for a in (diag, cp, cm)]
+    args.append(np.ascontiguousarray(f.reshape(n), dtype=float))
+    value, source = np.empty(n), np.empty(n)
+    A, H = np.empty((n, d, d)), np.empty((n, d, d))
+    constrained = np.empty(n, dtype=np.bool_)
+    if d == 2:
+        _controls_2d(*args, float(sign_tol), value, A, H, constrained, source)
+    else:
+        _controls_3d(*args, float(sign_tol), _COMBOS, _FACES, value, A, H, constrained, source)
+    return ControlField(value.reshape(shape), A.reshape(shape + (d, d)), H.reshape(shape + (d, d)),
+                        source.reshape(shape), constrained.reshape(shape))
+
+
+@njit(**_JIT)
+def _screen(rho, second_weight, face_weight, delta0_in, delta0_face, steepness2, screen, delta0, mask):
+    """``delta0`` and the screened mask of :meth:`mkgrid.averaging.DualCellAverage._screened` (3-D arrays: a
+    2-D field is passed with a last axis of length 1)."""
+    n0, n1, n2 = rho.shape[0] - 1, rho.shape[1] - 1, rho.shape[2] - 1
+    dims = (n0, n1, n2)
+    for i in range(n0 + 1):
+        for j in range(n1 + 1):
+            for k in range(n2 + 1):
+                r = rho[i, j, k]
+                second = 0.0
+                normal = 0.0
+                for ax in range(3):
+                    n = dims[ax]
+                    if n == 0:  # the padding axis of a 2-D field
+                        continue
+                    p = (i, j, k)[ax]
+                    up = _reflect(p + 1, n)
+                    dn = _reflect(p - 1, n)
+                    if ax == 0:
+                        ru, rd = rho[up, j, k], rho[dn, j, k]
+                    elif ax == 1:
+                        ru, rd = rho[i, up, k], rho[i, dn, k]
+                    else:
+                        ru, rd = rho[i, j, up], rho[i, j, dn]
+                    s = abs(ru + rd - 2 * r) / second_weight
+                    if s > second:
+                        second = s
+                    # on a face normal to ax: the inner neighbour is ru at p = 0 and rd at p = n
+                    if p == 0:
+                        s = abs(ru - r) / face_weight
+                        if s > normal:
+                            normal = s
+                    if p == n:
+                        s = abs(rd - r) / face_weight
+                        if s > normal:
+                            normal = s
+                q = normal / r
+                steep = q * q
+                d0 = delta0_in - (delta0_in - delta0_face) * steep / (steep + steepness2)
+                delta0[i, j, k] = d0
+                mask[i, j, k] = max(second, normal) > screen * d0 * r
+
+
+@njit(**_JIT)
+def _grow(mask, out):
+    """``out`` = ``mask`` or'ed with its axis neighbours (edge padding); returns the number set."""
+    n0, n1, n2 = mask.shape[0] - 1, mask.shape[1] - 1, mask.shape[2] - 1
+    count = 0
+    for i in range(n0 + 1):
+        for j in range(n1 + 1):
+            for k in range(n2 + 1):
+                m = (mask[i, j, k] or mask[max(i - 1, 0), j, k] or mask[min(i + 1, n0), j, k]
+                     or mask[i, max(j - 1, 0), k] or mask[i, min(j + 1, n1), k]
+                     or mask[i, j, max(k - 1, 0)] or mask[i, j, min(k + 1, n2)])
+                out[i, j, k] = m
+                count += m
+    return count
+
+
+def screen(rho: np.ndarray, delta0: float, face_delta0: float, steepness: float, fraction: float):
+    """Flat indices of the screened vertices and their delta0: what
+    :meth:`mkgrid.averaging.DualCellAverage._screened` computes with NumPy (the reference), by the same
+    floating-point operations."""
+    r = rho if rho.ndim == 3 else rho[..., None]
+    r = np.ascontiguousarray(r, dtype=float)
+    d0 = np.empty(r.shape)
+    mask = np.empty(r.shape, dtype=np.bool_)
+    _screen(r, 24.0, 4.0, float(delta0), float(face_delta0), float(steepness**2), float(fraction), d0, mask)
+    if mask.any():
+        grown = np.empty_like(mask)
+        _grow(mask, grown)
+        mask = grown
+    flat = np.flatnonzero(mask)
+    return flat, d0.reshape(-1)[flat]
+
+
+@njit(**_JIT)
+def _monotone_sum(A, where, c, scale2, scaled, rtol, out):
+    d = A.shape[-1]
+    trial = np.empty((d, d))
+    for r in range(where.size):
+        row = where[r]
+        for t in (1.0, 0.5, 0.25):
+            ok = True
+            for k in range(d):
+                for l in range(d):
+                    trial[k, l] = A[row, k, l] + t * c[r, k, l]
+                if not trial[k, k] > 0:
+                    ok = False
+            if ok:
+                for k in range(d):
+                    diag = trial[k, k] / scale2[k, k] if scaled else trial[k, k]
+                    off = 0.0
+                    for l in range(d):
+                        e = abs(trial[k, l] / scale2[k, l] if scaled else trial[k, l])
+                        off = e if l == 0 else off + e
+                    off -= abs(diag)
+                    if diag < off - rtol:
+                        ok = False
+            if ok:
+                for k in range(d):
+                    for l in range(d):
+                        out[row, k, l] = trial[k, l]
+                break
+
+
+def monotone_sum(A: np.ndarray, where: np.ndarray, c: np.ndarray, scale2: np.ndarray, scaled: bool,
+                 rtol: float = 1e-10) -> np.ndarray:
+    """:meth:`mkgrid.solvers.problem.Problem._monotone_sum` (the NumPy reference) in one compiled pass:
+    ``A + t C`` at the rows ``where`` with the largest ``t`` in (1, 1/2, 1/4) that keeps the stencil monotone
+    (:func:`mkgrid.stencils.monotone_violations` of the controls scaled by ``scale2``, where ``scaled``) and the
+    diagonal positive, else ``A``."""
+    d = A.shape[-1]
+    flat = np.ascontiguousarray(A.reshape(-1, d, d))
+    out = flat.copy()
+    _monotone_sum(flat, np.ascontiguousarray(where, dtype=np.int64), np.ascontiguousarray(c, dtype=float),
+                  np.ascontiguousarray(scale2, dtype=float), bool(scaled), float(rtol), out)
+    return out.reshape(A.shape)
+
+
+@njit(**_JIT)
+def _gauss_points(vertices, diag, cp, cm, rows, table, h, points, hessians):
+    d = vertices.shape[1]
+    for r in range(rows.size):
+        i = rows[r]
+        # the central Hessian: I + the second differences with the mean of the two cross stencils
+        p = 0
+        for k in range(d):
+            hessians[r, k, k] = 1.0 + diag[i, k]
+            for l in range(k + 1, d):
+                hessians[r, k, l] = hessians[r, l, k] = 0.5 * (cp[i, p] + cm[i, p])
+                p += 1
+        for q in range(table.shape[0]):
+            for k in range(d):
+                off = h[0] * hessians[r, k, 0] * table[q, i, 0]
+                for l in range(1, d):
+                    off = off + h[l] * hessians[r, k, l] * table[q, i, l]
+                points[q, r, k] = vertices[i, k] + off
+
+
+def gauss_points(vertices: np.ndarray, diag: np.ndarray, cp: np.ndarray, cm: np.ndarray, rows: np.ndarray,
+                 table: np.ndarray, h) -> tuple[np.ndarray, np.ndarray]:
+    """The Gauss points of the dual cells of the vertices ``rows`` (flat indices), shaped ``(2**d, m, d)``, and
+    their central Hessians ``(m, d, d)``: what :func:`mkgrid.averaging.central_hessian` and the offsets of
+    :class:`mkgrid.averaging.DualCellAverage` compute with NumPy, by the same operations.
+
+    ``table`` holds every vertex's node coordinates per Gauss point, ``(2**d, n, d)``.
+    """
+    d = vertices.shape[-1]
+    flat = [np.ascontiguousarray(a.reshape(-1, a.shape[-1])) for a in (vertices, diag, cp, cm)]
+    points = np.empty((table.shape[0], rows.size, d))
+    hessians = np.empty((rows.size, d, d))
+    _gauss_points(*flat, np.ascontiguousarray(rows, dtype=np.int64), table, np.asarray(h, dtype=float), points,
+                  hessians)
+    return points, hessians
+
+
+@njit(**_JIT)
+def _inside(points, lower, upper):
+    for i in range(points.shape[0]):
+        for k in range(points.shape[1]):
+            x = points[i, k]
+            if not (x >= lower[k] and x <= upper[k]):  # NaN is outside
+                return False
+    return points.shape[0] > 0
+
+
+def inside(points: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> bool:
+    """Whether every point (C-contiguous floats shaped ``(..., d)``) lies in the closed box; False for none."""
+    return bool(_inside(points.reshape(-1, points.shape[-1]), lower, upper))
+
+
+@njit(**_JIT)
+def _blend(rho, screened, delta0, values, centre, mean, a_c, a_m):
+    q = values.shape[0]
+    averaged = 0
+    for r in range(screened.size):
+        s = values[0, r]
+        for j in range(1, q):
+            s = s + values[j, r]
+        mu = s / q
+        c = rho[screened[r]]
+        delta = 1.0 - c / mu
+        # the limiter g = delta^5 / (delta^4 + delta0^4) and its derivative
+        d4 = delta**4.0
+        e4 = delta0[r] ** 4.0
+        den = d4 + e4
+        g = delta * d4 / den
+        dg = d4 * (d4 + 5 * e4) / (den * den)
+        rho[screened[r]] = c + g * mu
+        centre[r] = c
+        mean[r] = mu
+        a_c[r] = 1.0 - dg
+        a_m[r] = g + dg * c / mu
+        if abs(delta) > delta0[r]:
+            averaged += 1
+    return averaged
+
+
+def blend(rho: np.ndarray, screened: np.ndarray, delta0: np.ndarray, values: np.ndarray):
+    """The blend of :class:`mkgrid.averaging.DualCellAverage` at the screened vertices, in place in ``rho``
+    (C-contiguous): the Gauss mean of ``values`` (``(2**d, m)``, the density at the Gauss points), the point
+    value, the limiter, and the weights ``1 - g'`` and ``g + g' rho'/mean`` of the derivatives.
+
+    Returns ``averaged, centre, mean, (a_c, a_m)``, by the operations of the NumPy reference.
+    """
+    m = screened.size
+    centre, mean, a_c, a_m = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+    averaged = _blend(rho.reshape(-1), screened, delta0, np.ascontiguousarray(values), centre, mean, a_c, a_m)
+    return int(averaged), centre, mean, (a_c, a_m)
+
+
+@njit(**_JIT)
+def _drift(grad, weight, screened, a_c, a_m, use, table, h, normal, beta, C):
+    n, d = weight.shape[0], grad.shape[1]
+    q = table.shape[0]
+    mu = use.size
+    for i in range(n):
+        for k in range(d):
+            beta[i, k] = grad[i, k]
+    for r in range(screened.size):
+        i = screened[r]
+        for k in range(d):
+            beta[i, k] = beta[i, k] * a_c[r]
+    dH = np.zeros((d, d))
+    for u in range(mu):
+        r = use[u]
+        i = screened[r]
+        dH[:, :] = 0.0
+        for k in range(d):
+            g_mean = grad[n + u, k]
+            for j in range(1, q):
+                g_mean = g_mean + grad[n + j * mu + u, k]
+            beta[i, k] = beta[i, k] + a_m[r] * g_mean / q
+            for l in range(d):
+                s = grad[n + u, k] * (h[l] * table[0, i, l])
+                for j in range(1, q):
+                    s = s + grad[n + j * mu + u, k] * (h[l] * table[j, i, l])
+                dH[k, l] = a_m[r] * s / q
+        w = weight[i] * 0.5
+        for k in range(d):
+            for l in range(d):
+                C[r, k, l] = w * (dH[k, l] + dH[l, k])
+    for i in range(n):
+        for k in range(d):
+            b = weight[i] * beta[i, k]
+            beta[i, k] = 0.0 if normal[i, k] else -b
+
+
+def drift(grad: np.ndarray, weight: np.ndarray, screened: np.ndarray, weights, use: np.ndarray,
+          table: np.ndarray, h, normal: np.ndarray):
+    r"""The linearisation of :meth:`mkgrid.solvers.problem.Problem._linearisation` from the gradients of the
+    density: the drift :math:`-\beta` (``(n, d)``, zero along the normal on the faces) and the control correction
+    :math:`C` at the screened vertices (``(m, d, d)``), by the operations of the NumPy reference.
+
+    ``grad`` holds :math:`\nabla\rho'` at the ``n`` vertices and then at the Gauss points of the screened rows
+    ``use`` (``(2**d, len(use))``, Gauss point major); ``weights`` are ``(a_c, a_m)`` of :func:`blend`,
+    ``weight`` :math:`s/(d\bar\rho)` per vertex, ``normal`` the per-axis face flags of the vertices.
+    """
+    n = weight.size
+    d = grad.shape[-1]
+    beta = np.empty((n, d))
+    C = np.zeros((screened.size, d, d))
+    a_c, a_m = weights
+    _drift(np.ascontiguousarray(grad), np.ascontiguousarray(weight.reshape(-1)), screened, a_c, a_m,
+           np.ascontiguousarray(use, dtype=np.int64), table, np.asarray(h, dtype=float), normal, beta, C)
+    return beta, C
+
+
+@contextmanager
+def single_threaded(vertices: int):
+    """Run numba's parallel kernels (controls, assembly) on one thread inside, on grids of fewer than
+    :data:`SERIAL_BELOW` vertices: there a parallel region costs more than it saves, and far more on shared cores."""
+    if vertices >= SERIAL_BELOW:
+        yield
+        return
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(before)
+
+
+def warm_up() -> None:
+    """Load (or compile, the first time on a machine) every kernel on tiny inputs."""
+    for d in (2, 3):
+        v = np.zeros((3,) * d)
+        coords = [np.linspace(0.0, 1.0, 3)] * d
+        _, diag, cp, cm = differences(v, coords, spacing_constants(np.full(d, 0.5)))
+        field = controls(diag, cp, cm, np.ones(v.shape))
+        screen(np.ones(v.shape), 0.3, 0.05, 0.05, 0.08)
+        A = field.controls.reshape(-1, d, d)
+        monotone_sum(A, np.arange(2), A[:2], np.ones((d, d)), True)
+        inside(np.zeros((2, d)), np.zeros(d), np.ones(d))
+        rows = np.arange(2)
+        averaged, centre, mean, weights = blend(np.ones(v.shape), rows, np.full(2, 0.3), np.ones((2**d, 2)))
+        drift(np.zeros((v.size + 2**d, d)), np.ones(v.size), rows, weights, rows[:1], np.zeros((2**d, v.size, d)),
+              np.full(d, 0.5), np.zeros((v.size, d), dtype=np.bool_))
+        gauss_points(v[..., None] + np.zeros(d), diag, cp, cm, np.arange(2), np.zeros((2**d, v.size, d)),
+                     np.full(d, 0.5))

@@ -1,0 +1,224 @@
+"""The compiled, serial kernels of one evaluation (mkgrid._evaluate) against the NumPy references they replace."""
+
+import importlib.util
+
+import numpy as np
+import pytest
+
+from mkgrid.averaging import FACE_STEEPNESS, DualCellAverage, central_hessian
+from mkgrid.controls import optimal_controls
+from mkgrid.density import Density
+from mkgrid.grid import Grid
+from mkgrid.solvers.problem import Problem
+from mkgrid.stencils import gradient, second_differences
+
+pytestmark = pytest.mark.skipif(importlib.util.find_spec("numba") is None,
+                                reason="numba is not installed (pip install numba)")
+
+# 2-D and 3-D, square and unequal cells, unit and other boxes
+GRIDS = [
+    ((12, 12), None),
+    ((9, 14), ((0.0, 3.0), (-1.0, 0.5))),
+    ((6, 6, 6), None),
+    ((5, 8, 4), ((0.0, 2.0), (0.0, 1.0), (1.0, 1.5))),
+]
+
+
+def _grid(cells, box):
+    return Grid(cells, len(cells), box)
+
+
+def _potential(g: Grid, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    x = g.to_unit(g.points)
+    smooth = 0.02 * np.prod(np.cos(np.pi * x), axis=-1)
+    return smooth + 1e-3 * rng.standard_normal(g.shape)
+
+
+@pytest.mark.parametrize("cells,box", GRIDS)
+def test_differences_equal_the_numpy_stencils(cells, box):
+    from mkgrid import _evaluate
+
+    g = _grid(cells, box)
+    v = _potential(g, 0)
+    vertices, diag, cp, cm = _evaluate.differences(v, g.coordinates, _evaluate.spacing_constants(g.spacing))
+    ref_diag, ref_cp, ref_cm = second_differences(v, g.spacing)
+    # the same operations in the same order: equal to the last bit
+    assert np.array_equal(vertices, g.points + gradient(v, g.spacing))
+    assert np.array_equal(diag, ref_diag)
+    assert np.array_equal(cp, ref_cp)
+    assert np.array_equal(cm, ref_cm)
+
+
+def test_differences_flag_a_non_finite_potential():
+    from mkgrid import _evaluate
+
+    g = Grid(8, 2)
+    v = np.zeros(g.shape)
+    v[3, 5] = np.nan
+    assert _evaluate.differences(v, g.coordinates, _evaluate.spacing_constants(g.spacing)) is None
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_serial_controls_equal_the_numpy_reference(dim):
+    from mkgrid import _evaluate
+
+    rng = np.random.default_rng(dim)
+    n, P = 4000, dim * (dim - 1) // 2
+    diag = rng.normal(0, 0.3, (n, dim))
+    cp = rng.normal(0, 0.3, (n, P))
+    cm = cp + rng.normal(0, 0.1, (n, P))
+    cm[: n // 10] = cp[: n // 10]
+    f = rng.uniform(0.2, 4.0, n)
+    fast = _evaluate.controls(diag, cp, cm, f)
+    ref = optimal_controls(diag, cp, cm, f, backend="numpy")
+    compiled = optimal_controls(diag, cp, cm, f, backend="numba")
+    assert ref.constrained.any()
+    assert np.max(np.abs(fast.value - ref.value)) < 1e-13
+    assert np.array_equal(fast.constrained, ref.constrained)
+    assert np.max(np.abs(fast.source - ref.source)) < 1e-13
+    # the parallel kernel it shares its arithmetic with: equal to the last bit
+    assert np.array_equal(fast.value, compiled.value)
+    assert np.array_equal(fast.controls, compiled.controls)
+    assert np.array_equal(fast.hessian, compiled.hessian)
+    assert np.max(np.abs(fast.source - compiled.source)) <= 4e-16 * np.max(np.abs(compiled.source))
+
+
+def _rough_density(dim, seed):
+    """A density with a steep face layer, a peak and ripples: faces, screening and its growth all active."""
+    rng = np.random.default_rng(seed)
+    c = rng.uniform(0.3, 0.7, dim)
+
+    def fn(*x):
+        r2 = sum((xi - ci) ** 2 for xi, ci in zip(x, c))
+        return 1 + 40 * x[0] + 300 * np.exp(-r2 / 0.01) + 0.3 * np.sin(9 * x[-1])
+
+    return Density(fn, dim)
+
+
+@pytest.mark.parametrize("cells,box", GRIDS)
+def test_screening_equals_the_numpy_reference(cells, box):
+    from mkgrid import _evaluate
+
+    g = _grid(cells, box)
+    dens = _rough_density(g.dim, 1)
+    avg = DualCellAverage(g, dens)
+    rho = dens(g.points + 0.01 * np.sin(7 * g.points))
+    flat, delta0 = avg._screened_numpy(rho)
+    fast_flat, fast_delta0 = _evaluate.screen(rho, avg.delta0, avg.face_delta0, FACE_STEEPNESS, avg.screen)
+    assert 0 < flat.size < g.size  # some vertices screened, not all
+    assert np.array_equal(fast_flat, flat)
+    assert np.array_equal(fast_delta0, delta0)
+    assert np.array_equal(avg._screened(rho)[0], flat)
+
+
+@pytest.mark.parametrize("cells,box", GRIDS)
+def test_gauss_points_equal_the_numpy_offsets(cells, box):
+    from mkgrid import _evaluate
+    from mkgrid.averaging import _offsets
+
+    g = _grid(cells, box)
+    v = _potential(g, 2)
+    vertices, diag, cp, cm = _evaluate.differences(v, g.coordinates, _evaluate.spacing_constants(g.spacing))
+    avg = DualCellAverage(g, _rough_density(g.dim, 2))
+    rows = np.arange(0, g.size, 3)
+    xi = avg._nodes(rows)
+    points, hessians = _evaluate.gauss_points(vertices, diag, cp, cm, rows, avg._table, g.spacing)
+    flat = [a.reshape(-1, a.shape[-1])[rows] for a in (diag, cp, cm)]
+    ref_h = central_hessian(*flat)
+    assert np.array_equal(hessians, ref_h)
+    assert np.array_equal(points, vertices.reshape(-1, g.dim)[rows] + _offsets(ref_h, xi, g.spacing))
+
+
+@pytest.mark.parametrize("cells,box", GRIDS)
+def test_monotone_sum_equals_the_numpy_reference(cells, box):
+    from mkgrid import _evaluate
+
+    g = _grid(cells, box)
+    prob = Problem(g, _rough_density(g.dim, 3).normalized(), average=True)
+    st = prob.evaluate(_potential(g, 3))
+    A = st.field.controls
+    rng = np.random.default_rng(3)
+    d = g.dim
+    where = np.sort(rng.choice(g.size, g.size // 2, replace=False))
+    c = rng.normal(0, 0.3, (where.size, d, d))
+    c = 0.5 * (c + np.swapaxes(c, -1, -2))
+    ref = prob._monotone_sum_numpy(A, (where, c))
+    fast = _evaluate.monotone_sum(A, where, c, prob._scale2, prob._scaled)
+    changed = np.any(ref != A, axis=(-1, -2))
+    assert 0 < changed.sum() < where.size  # some corrections taken in full or in part, some refused
+    assert np.array_equal(fast, ref)
+    assert np.array_equal(prob._monotone_sum(A, (where, c)), ref)
+
+
+def test_inside_equals_the_numpy_test():
+    from mkgrid import _evaluate
+
+    rng = np.random.default_rng(5)
+    lower, upper = np.array([0.0, -1.0]), np.array([2.0, 1.0])
+    for _ in range(50):
+        p = rng.uniform(-0.02, 1.0, (30, 2)) * [2.0, 1.0]
+        if rng.random() < 0.3:
+            p[rng.integers(30)] = np.nan
+        expected = bool(np.all((p >= lower) & (p <= upper)))
+        assert _evaluate.inside(p, lower, upper) is expected
+    assert _evaluate.inside(np.zeros((0, 2)), lower, upper) is False
+
+
+@pytest.mark.parametrize("cells,box", GRIDS)
+def test_compiled_problem_equals_the_numpy_problem(cells, box):
+    """Problem.evaluate and the Newton matrix with every compiled kernel against the NumPy paths."""
+    g = _grid(cells, box)
+    dens = _rough_density(g.dim, 4).normalized()
+    fast = Problem(g, dens, average=True)
+    ref = Problem(g, dens, average=True)
+    ref._constants, ref._serial = None, False  # the NumPy stencils, the reference controls
+    ref.averager.compiled = False
+    v = _potential(g, 4)
+    a, b = fast.evaluate(v), ref.evaluate(v)
+    assert np.array_equal(a.vertices, b.vertices)
+    assert np.max(np.abs(a.value - b.value)) <= 1e-13 * np.max(np.abs(b.value))
+    assert np.max(np.abs(a.rho - b.rho)) <= 1e-13 * np.max(b.rho)
+    Ka, Kb = fast.matrix(a, drift=True, pin=True), ref.matrix(b, drift=True, pin=True)
+    assert np.max(np.abs((Ka - Kb).toarray())) <= 1e-12 * np.max(np.abs(Kb.data))
+
+
+def test_single_threaded_restores_the_thread_count():
+    import numba
+
+    from mkgrid import _evaluate
+
+    before = numba.get_num_threads()
+    with _evaluate.single_threaded(100):
+        assert numba.get_num_threads() == 1
+    assert numba.get_num_threads() == before
+    with _evaluate.single_threaded(_evaluate.SERIAL_BELOW):
+        assert numba.get_num_threads() == before
+
+
+@pytest.mark.parametrize("cells,box", GRIDS)
+def test_blend_and_drift_equal_the_numpy_averaging(cells, box):
+    """The dual-cell density and its linearisation, compiled, against the NumPy DualCellAverage and
+    Problem._linearisation."""
+    g = _grid(cells, box)
+    dens = _rough_density(g.dim, 6).normalized()
+    fast = Problem(g, dens, average=True)
+    ref = Problem(g, dens, average=True)
+    ref.averager.compiled = False
+    v = _potential(g, 6)
+    a, b = fast.evaluate(v), ref.evaluate(v)
+    assert a.dual.weights is not None and b.dual.weights is None
+    assert 0 < a.dual.screened.size < g.size and a.dual.averaged > 0
+    assert np.array_equal(a.dual.screened, b.dual.screened)
+    assert a.dual.averaged == b.dual.averaged
+    for name in ("centre", "mean", "hessians", "points"):
+        assert np.array_equal(getattr(a.dual, name), getattr(b.dual, name)), name
+    assert np.max(np.abs(a.dual.value - b.dual.value)) <= 1e-14 * np.max(b.dual.value)
+    # the same state into both linearisations: the compiled drift against derivatives + the NumPy weights
+    beta, (rows, C) = fast._linearisation(a)
+    ref_beta, (ref_rows, ref_C) = ref._linearisation(
+        type(a)(a.v, a.vertices, a.field, a.rho, type(a.dual)(**{**a.dual.__dict__, "weights": None})))
+    assert np.array_equal(rows, ref_rows)
+    assert np.max(np.abs(beta - ref_beta)) <= 1e-13 * np.max(np.abs(ref_beta))
+    assert np.max(np.abs(C - ref_C)) <= 1e-13 * max(np.max(np.abs(ref_C)), 1e-300)
+    assert np.abs(ref_C).max() > 0

@@ -1,0 +1,264 @@
+"""The compiled fast paths of the multigrid solver against the straightforward ones.
+
+:class:`mkgrid._vcycle.StencilHierarchy` (compiled Galerkin products, matrix-free transfers, the multicolour and
+lexicographic cycles, the compiled BiCGSTAB) against SciPy's sparse products, SciPy's ``bicgstab``, PyAMG's cycle and
+plain NumPy references, on the matrices of tests/test_vcycle.py (square and semi-coarsened grids, 2-D and 3-D,
+Newton matrices with drift, which are not symmetric).
+"""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from mkgrid.linalg import DirectSolver, MultigridSolver, _restriction, coarsening_levels, prolongation
+
+pytest.importorskip("numba")
+import mkgrid._vcycle as V  # noqa: E402
+from test_vcycle import CASES, _lu_callback  # noqa: E402
+
+
+def _sequence(g):
+    return coarsening_levels(g.cells, g.spacing)
+
+
+@pytest.fixture(scope="module", params=list(CASES))
+def case(request):
+    g, K = CASES[request.param]()
+    b = np.random.default_rng(3).normal(size=g.size)
+    return g, K, V.StencilHierarchy(K, g.cells, _sequence(g)), b
+
+
+def _with_indices(K, dtype):
+    """``K`` with index arrays of ``dtype`` (the assembly gives int32 where it fits)."""
+    return sp.csr_matrix((K.data, K.indices.astype(dtype), K.indptr.astype(dtype)), shape=K.shape)
+
+
+# -- set-up: the stencil format and the Galerkin products -----------------------------------------------------------
+
+def test_the_finest_level_is_the_matrix(case):
+    g, K, H, _ = case
+    K0 = K.copy()
+    K0.eliminate_zeros()
+    C = H.csr(0)
+    assert np.array_equal(C.indptr, K0.indptr) and np.array_equal(C.indices, K0.indices)
+    assert np.array_equal(C.data, K0.data)
+
+
+def test_galerkin_products_equal_scipys(case):
+    """Each coarse level is SciPy's ``P.T @ A @ P`` of the level above: the same CSR structure, values to rounding."""
+    g, K, H, _ = case
+    for k, (coarse, axes) in enumerate(_sequence(g)):
+        A = H.csr(k)
+        ref = (prolongation(coarse, axes=axes).T @ A @ prolongation(coarse, axes=axes)).tocsr()
+        ref.sort_indices()
+        C = H.csr(k + 1)
+        assert np.array_equal(C.indptr, ref.indptr) and np.array_equal(C.indices, ref.indices)
+        assert np.max(np.abs(C.data - ref.data)) <= 1e-14 * np.max(np.abs(ref.data))
+
+
+def test_int32_and_int64_indices_give_the_same_hierarchy(case):
+    g, K, H, b = case
+    for dtype in (np.int32, np.int64):
+        K2 = _with_indices(K, dtype)
+        H2 = V.StencilHierarchy(K2, g.cells, _sequence(g))
+        for k in range(H.levels):
+            assert np.array_equal(H2.stencil(k)[0], H.stencil(k)[0])
+        assert np.array_equal(H2.bicgstab(K2, b, rtol=1e-8)[0], H.bicgstab(K, b, rtol=1e-8)[0])
+
+
+def test_matrices_that_are_no_grid_stencils_are_refused():
+    g, K = CASES["2d-newton"]()
+    n1 = g.shape[1]
+    far = K.tolil()
+    far[0, 2] = -1.0  # two vertices apart
+    wrap = K.tolil()
+    wrap[n1 - 1, n1] = -1.0  # the end of one grid line and the start of the next: an offset of one, no neighbours
+    for M in (far.tocsr(), wrap.tocsr()):
+        with pytest.raises(ValueError, match="no grid neighbours"):
+            V.StencilHierarchy(M, g.cells, _sequence(g))
+    # ... and the solver takes the compiled CSR cycle instead, with the same solution as LU
+    M = wrap.tocsr() + 0.5 * sp.identity(g.size, format="csr")
+    mg = MultigridSolver(g.cells, g.dim)
+    b = np.ones(g.size)
+    x = mg.setup(M)(b, rtol=1e-11)
+    assert mg._stencil is None and isinstance(mg._preconditioner, V.CompiledVCycle)
+    assert np.linalg.norm(x - DirectSolver().setup(M)(b)) <= 1e-8 * np.linalg.norm(x)
+
+
+# -- the cycle's kernels ---------------------------------------------------------------------------------------------
+
+def test_transfers_equal_the_csr_products_bit_for_bit(case):
+    g, K, H, b = case
+    T = H._table
+    for k, (coarse, axes) in enumerate(_sequence(g)):
+        f, c = T[k, V._LS0:V._LS2 + 1], T[k + 1, V._LS0:V._LS2 + 1]
+        h = T[k, V._LH0:V._LH2 + 1]
+        nf, nc, pc = H._sizes[k], H._sizes[k + 1], int(T[k + 1, V._LPAD])
+        rng = np.random.default_rng(k)
+        r, e = rng.normal(size=nf), rng.normal(size=nc)
+        for par in (False, True):
+            bc = np.empty(nc)
+            (V.restrict_par if par else V.restrict_seq)(r, *f, *h, bc, *c)
+            assert np.array_equal(bc, _restriction(coarse, axes) @ r)
+            x0 = rng.normal(size=nf)
+            pf = int(T[k, V._LPAD])
+            x, ep = np.zeros(nf + 2 * pf), np.zeros(nc + 2 * pc)
+            x[pf:pf + nf], ep[pc:pc + nc] = x0, e
+            (V.prolong_add_par if par else V.prolong_add_seq)(ep, pc, c[1], c[2], *h, x, pf, *f)
+            expected = x0.copy()
+            expected += prolongation(coarse, axes=axes) @ e
+            assert np.array_equal(x[pf:pf + nf], expected)
+
+
+def _colour_sweep(A, x, b, shape, backward):
+    """Reference multicolour Gauss-Seidel: whole colour classes at once (independent rows), NumPy products."""
+    coords = np.indices(shape).reshape(len(shape), -1)
+    colour = np.zeros(A.shape[0], dtype=int)
+    for a in range(len(shape)):
+        colour = 2 * colour + coords[a] % 2
+    d = A.diagonal()
+    for c in (range(2 ** len(shape) - 1, -1, -1) if backward else range(2 ** len(shape))):
+        rows = np.flatnonzero((colour == c) & (d != 0))
+        x[rows] += (b[rows] - (A @ x)[rows]) / d[rows]
+    return x
+
+
+@pytest.mark.parametrize("level", [0, 1])
+def test_multicolour_sweeps_are_colour_by_colour_gauss_seidel(case, level):
+    g, K, H, _ = case
+    if level >= H.levels - 1:
+        pytest.skip("a single smoothed level")
+    vals, codes, shape = H.stencil(level)
+    A = H.csr(level)
+    T = H._table
+    n, m, c, pad, var = H._sizes[level], vals.shape[1], int(T[level, V._LC]), int(T[level, V._LPAD]), \
+        int(T[level, V._LVAR])
+    rng = np.random.default_rng(5)
+    b, x0 = rng.normal(size=n), rng.normal(size=n)
+    for a in (0, 1):
+        ref = _colour_sweep(A, x0.copy(), b, tuple(s for s in shape if s > 1) if shape[0] == 1 else shape, a == 1)
+        for sweep in (V.mc_sweep_seq, V.mc_sweep_par):
+            x = np.zeros(n + 2 * pad)
+            x[pad:pad + n] = x0
+            sweep(vals.reshape(-1), H._offs[level], m, c, var, x, b, pad, *shape, a)
+            assert np.max(np.abs(x[pad:pad + n] - ref)) <= 1e-13 * np.max(np.abs(ref))
+
+
+def test_lexicographic_cycle_is_pyamgs_bit_for_bit(case):
+    """With the same matrices and PyAMG solving the coarsest grid as the compiled cycles do, every step rounds alike."""
+    from pyamg.multilevel import MultilevelSolver
+    from pyamg.relaxation.smoothing import change_smoothers
+
+    g, K, _, b = case
+    H = V.StencilHierarchy(K, g.cells, _sequence(g), smoother="lexicographic")
+    levels = []
+    for k, (coarse, axes) in enumerate(_sequence(g)):
+        lvl = MultilevelSolver.Level()
+        lvl.A, lvl.P, lvl.R = (K if k == 0 else H.csr(k)), prolongation(coarse, axes=axes), _restriction(coarse, axes)
+        levels.append(lvl)
+    last = MultilevelSolver.Level()
+    last.A = H.csr(H.levels - 1)
+    ml = MultilevelSolver(levels + [last], coarse_solver="splu")
+    change_smoothers(ml, ("gauss_seidel", {"sweep": "forward"}), ("gauss_seidel", {"sweep": "backward"}))
+    ml.coarse_solver = _lu_callback(last.A)
+    y = H.vcycle(b)[H.pad:H.pad + b.size]
+    assert np.array_equal(ml.aspreconditioner(cycle="V") @ b, y)
+    assert np.array_equal(V.CompiledVCycle.from_multilevel(ml) @ b, y)
+
+
+def test_the_cycle_does_not_depend_on_threads(case):
+    g, K, H, b = case
+    seq = V.StencilHierarchy(K, g.cells, _sequence(g), parallel=False)
+    par = V.StencilHierarchy(K, g.cells, _sequence(g), parallel=True)
+    assert np.array_equal(seq.vcycle(b), par.vcycle(b))
+    assert np.array_equal(seq.bicgstab(K, b, rtol=1e-9)[0], par.bicgstab(K, b, rtol=1e-9)[0])
+    # reentrant: a second application gives the same vector and leaves b alone
+    b0 = b.copy()
+    assert np.array_equal(par.preconditioner() @ b, par.preconditioner() @ b) and np.array_equal(b, b0)
+
+
+# -- BiCGSTAB --------------------------------------------------------------------------------------------------------
+
+def _scipy(K, b, M, **kw):
+    count = [0]
+
+    def cb(_):
+        count[0] += 1
+
+    x, info = spla.bicgstab(K, b, atol=0.0, M=M, callback=cb, **kw)
+    return x, count[0], info
+
+
+@pytest.mark.parametrize("smoother", ["multicolour", "lexicographic"])
+def test_bicgstab_follows_scipys(case, smoother):
+    """The same iterations as SciPy's ``bicgstab`` with the same preconditioner: counts, exits, iterates to rounding."""
+    g, K, _, b = case
+    H = V.StencilHierarchy(K, g.cells, _sequence(g), smoother=smoother)
+    M = H.preconditioner()
+    x0 = np.random.default_rng(9).normal(size=b.size) * 1e-3
+    for kw in ({"rtol": 1e-10, "maxiter": 200}, {"rtol": 1e-10, "maxiter": 200, "x0": x0},
+               {"rtol": 1e-14, "maxiter": 2}):
+        x_ref, count_ref, info_ref = _scipy(K, b, M, **kw)
+        x, count, relres, info = H.bicgstab(K, b, kw.get("x0"), kw["rtol"], kw["maxiter"])
+        assert (count, info) == (count_ref, info_ref)
+        assert relres == pytest.approx(np.linalg.norm(b - K @ x) / np.linalg.norm(b), rel=1e-6)
+        if info == 0:  # both converged: their difference is within the tolerance (the matrices are nearly singular)
+            assert relres <= 10 * kw["rtol"]
+            assert np.linalg.norm(K @ (x - x_ref)) <= 20 * kw["rtol"] * np.linalg.norm(b)
+        else:  # two iterations: the same iterate but for rounding
+            assert np.linalg.norm(x - x_ref) <= 1e-10 * np.linalg.norm(x_ref)
+
+
+def test_bicgstab_exits_as_scipys():
+    g, K = CASES["2d-newton"]()
+    H = V.StencilHierarchy(K, g.cells, _sequence(g))
+    M = H.preconditioner()
+    # b = 0: x = 0 at once
+    x, count, relres, info = H.bicgstab(K, np.zeros(g.size), np.ones(g.size))
+    assert (count, info, relres) == (0, 0, 0.0) and not x.any()
+    # a right-hand side so small that <r~, r> is below SciPy's breakdown tolerance eps^2: rho breakdown, -10
+    tiny = np.full(g.size, 1e-20)
+    _, count_ref, info_ref = _scipy(K, tiny, M, rtol=1e-8)
+    assert info_ref == -10 and H.bicgstab(K, tiny, rtol=1e-8)[1:4:2] == (count_ref, -10)
+    # an exact preconditioner (one level, the LU solve): done after half an iteration, no completed iteration
+    exact = V.StencilHierarchy(K, g.cells, [])
+    x_ref, count_ref, info_ref = _scipy(K, np.ones(g.size), exact.preconditioner(), rtol=1e-8)
+    x, count, _, info = exact.bicgstab(K, np.ones(g.size), rtol=1e-8)
+    assert (count, info) == (count_ref, info_ref) == (0, 0)
+    assert np.linalg.norm(x - x_ref) <= 1e-12 * np.linalg.norm(x_ref)
+
+
+def test_bicgstab_takes_another_matrix_than_the_hierarchys():
+    """Reuse: the Krylov iteration applies the matrix it is given, with a V-cycle built for an earlier one."""
+    g, K = CASES["2d-newton"]()
+    H = V.StencilHierarchy(K, g.cells, _sequence(g))
+    K2 = (K + 0.05 * sp.diags(np.linspace(0, 1, g.size))).tocsr()
+    b = np.ones(g.size)
+    x, _, relres, info = H.bicgstab(K2, b, rtol=1e-10)
+    assert info == 0 and np.linalg.norm(K2 @ x - b) <= 2e-10 * np.linalg.norm(b)
+
+
+# -- MultigridSolver -------------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("smoother", ["multicolour", "lexicographic", "pyamg"])
+def test_multigrid_solver_paths_agree_with_lu(case, smoother):
+    g, K, _, b = case
+    mg = MultigridSolver(g.cells, g.dim, tuple(float(h) for h in g.spacing), smoother=smoother)
+    x = mg.setup(K)(b, rtol=1e-12)
+    assert (mg._stencil is not None) == (smoother != "pyamg")
+    x_lu = DirectSolver().setup(K)(b)
+    assert np.linalg.norm(x - x_lu) <= 1e-9 * np.linalg.norm(x_lu)
+
+
+def test_a_failed_solve_is_an_error():
+    g, K = CASES["2d-newton"]()
+    b = np.ones(g.size)
+    b[7] = np.nan
+    with pytest.raises(Exception, match="BiCGSTAB failed"):
+        MultigridSolver(g.cells, g.dim).setup(K)(b)
+
+
+def test_unknown_smoother_is_refused():
+    with pytest.raises(ValueError, match="smoother"):
+        MultigridSolver(16, 2, smoother="jacobi")
