@@ -118,7 +118,22 @@ def run_extra(timeout: float) -> dict:
         raise RuntimeError(f"benchmarks/vcycle.py: {cycle.stderr.strip().splitlines()[-1]}")
     extra["vcycle"] = cycle.stdout
     extra["poisson"] = [run_poisson(n, dim, timeout) for n, dim in POISSON_SIZES]
+    small = subprocess.run([sys.executable, str(HERE / "small_grids.py")], capture_output=True, text=True,
+                           timeout=timeout, env=env)
+    if small.returncode != 0:
+        raise RuntimeError(f"benchmarks/small_grids.py: {small.stderr.strip().splitlines()[-1]}")
+    extra["small"] = small.stdout
     return extra
+
+
+def small_grid_times(text: str) -> dict:
+    """``{(example, n): best ms}`` from the table benchmarks/small_grids.py prints."""
+    out = {}
+    for line in text.splitlines():
+        parts = line.split()
+        if len(parts) >= 3 and not line.startswith("#") and parts[0].isdigit():
+            out[int(parts[0]), int(parts[1])] = float(parts[2])
+    return out
 
 
 #: the sizes of issue 11's yardstick (cells per axis, dimension): the targets' grids
@@ -179,6 +194,16 @@ def render_poisson(extra: dict, by: dict | None = None) -> list:
         a, f = p["pyamg"], p["floor"]
         out.append(f"| {p['n'] + 1}^{p['dim']} | {a['seconds']:.3f} ({a['iterations']}) | "
                    f"{f['seconds']:.3f} ({f['iterations']}) | {f['seconds'] / a['seconds']:.2f} |")
+    if "small" in extra:
+        ms = small_grid_times(extra["small"])
+        out += ["", "Small grids (`benchmarks/small_grids.py`, best of 20 `wall_time_s`, start-up excluded; issue 11: "
+                "32² ≤ 5 ms, 64² ≤ 10 ms):", "", "```", extra["small"].rstrip(), "```", "",
+                "| run | ms | target | met |", "|---|---|---|---|"]
+        for k in (1, 2, 3):
+            for n, limit in ((32, 5.0), (64, 10.0)):
+                if (k, n) in ms:
+                    out.append(f"| Example {k}, {n}² | {ms[k, n]:.1f} | ≤ {limit:.0f} | "
+                               f"{'yes' if ms[k, n] <= limit else 'no'} |")
     if by:
         size = {(p["n"], p["dim"]): p for p in extra["poisson"]}
         out += ["", "| run | whole solve s | PyAMG Poisson s | ratio | target | floor s | solve / floor | met |",
@@ -191,6 +216,11 @@ def render_poisson(extra: dict, by: dict | None = None) -> list:
             out.append(f"| {label} | {r['wall_time_s']:.3f} | {p['pyamg']['seconds']:.3f} | {ratio:.2f} | "
                        f"≤ {limit} | {p['floor']['seconds']:.3f} | {r['wall_time_s'] / p['floor']['seconds']:.1f} "
                        f"| {'yes' if ratio <= limit else 'no'} |")
+        runs = [by[k, n, "newton"]["wall_time_s"] for k in range(1, 7) for n in (10, 20, 40, 80)
+                if (k, n, "newton") in by]
+        if len(runs) == 24:
+            out += ["", f"All 24 thesis runs (Tables 4.1–4.6, default method): {sum(runs):.1f} s together "
+                        f"(issue 11: ≤ 10 s; {'met' if sum(runs) <= 10 else 'not met'})."]
     return out
 
 

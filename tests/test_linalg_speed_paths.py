@@ -145,6 +145,41 @@ def test_multicolour_sweeps_are_colour_by_colour_gauss_seidel(case, level):
             assert np.max(np.abs(x[pad:pad + n] - ref)) <= 1e-13 * np.max(np.abs(ref))
 
 
+def test_fused_level_steps_equal_the_separate_kernels(case):
+    """The multicolour cycle's fused steps (relax + residual + restriction; prolongation + relax) are the separate
+    kernels' operations, bit for bit."""
+    g, K, H, b = case
+    T = H._table
+    for k in range(H.levels - 1):
+        vals, _, shape = H.stencil(k)
+        A, off, m = vals.reshape(-1), H._offs[k], vals.shape[1]
+        c, var, pad, n = int(T[k, V._LC]), int(T[k, V._LVAR]), int(T[k, V._LPAD]), H._sizes[k]
+        f, h, cs = tuple(shape), tuple(T[k, V._LH0:V._LH2 + 1]), tuple(T[k + 1, V._LS0:V._LS2 + 1])
+        nc, pc = H._sizes[k + 1], int(T[k + 1, V._LPAD])
+        rng = np.random.default_rng(k)
+        bk, e0, x0 = rng.normal(size=n), rng.normal(size=nc), rng.normal(size=n)
+        # down, separately
+        x1, r1, bc1 = np.zeros(n + 2 * pad), np.empty(n), np.empty(nc)
+        V.mc_sweep_seq(A, off, m, c, var, x1, bk, pad, *f, 0)
+        V.stencil_residual_rows(A, off, m, var, f[1], f[2], x1, bk, r1, pad, 0, n)
+        V.restrict_seq(r1, *f, *h, bc1, *cs)
+        # up, separately
+        e = np.zeros(nc + 2 * pc)
+        e[pc:pc + nc] = e0
+        y1 = np.zeros(n + 2 * pad)
+        y1[pad:pad + n] = x0
+        V.prolong_add_seq(e, pc, cs[1], cs[2], *h, y1, pad, *f)
+        V.mc_sweep_seq(A, off, m, c, var, y1, bk, pad, *f, 1)
+        for down, up in ((V.mc_down_seq, V.mc_up_seq), (V.mc_down_par, V.mc_up_par)):
+            x2, r2, bc2 = np.zeros(n + 2 * pad), np.empty(n), np.empty(nc)
+            down(A, off, m, c, var, x2, bk, r2, pad, *f, *h, bc2, *cs)
+            assert np.array_equal(x1, x2) and np.array_equal(r1, r2) and np.array_equal(bc1, bc2)
+            y2 = np.zeros(n + 2 * pad)
+            y2[pad:pad + n] = x0
+            up(A, off, m, c, var, y2, bk, pad, *f, *h, e, pc, cs[1], cs[2])
+            assert np.array_equal(y1, y2)
+
+
 def test_lexicographic_cycle_is_pyamgs_bit_for_bit(case):
     """With the same matrices and PyAMG solving the coarsest grid as the compiled cycles do, every step rounds alike."""
     from pyamg.multilevel import MultilevelSolver
@@ -262,3 +297,20 @@ def test_a_failed_solve_is_an_error():
 def test_unknown_smoother_is_refused():
     with pytest.raises(ValueError, match="smoother"):
         MultigridSolver(16, 2, smoother="jacobi")
+
+
+def test_the_krylov_products_agree_in_either_format(case):
+    """The stencil-format product sums as SciPy's CSR product (the zeros of absent neighbours add nothing): the
+    whole solve is the same bit for bit with either, and a matrix that is no stencil runs as CSR."""
+    g, K, H, b = case
+    op = H.operator(K)
+    assert op[0] == 1 and np.shares_memory(op[4], H._vals)  # the finest level itself, no copy
+    csr = (0,) + op[1:]
+    assert np.array_equal(H.bicgstab(op, b, rtol=1e-9)[0], H.bicgstab(csr, b, rtol=1e-9)[0])
+    K2 = (K + 0.01 * sp.identity(g.size, format="csr")).tocsr()  # another matrix: converted, not the finest level
+    op2 = H.operator(K2)
+    assert op2[0] == 1 and not np.shares_memory(op2[4], H._vals)
+    assert np.array_equal(H.bicgstab(op2, b, rtol=1e-9)[0], H.bicgstab((0,) + op2[1:], b, rtol=1e-9)[0])
+    far = K.tolil()
+    far[0, g.size - 1] = -1e-3
+    assert H.operator(far.tocsr())[0] == 0

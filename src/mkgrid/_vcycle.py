@@ -1,6 +1,6 @@
-r"""Compiled (numba) multigrid V-cycle with the arithmetic of PyAMG's preconditioner.
+r"""Compiled (numba) multigrid for :class:`mkgrid.linalg.MultigridSolver`: two V-cycles and a BiCGSTAB.
 
-:class:`CompiledVCycle` applies, in one compiled call, what
+**The CSR cycle**, :class:`CompiledVCycle`, applies in one compiled call what
 ``MultilevelSolver.aspreconditioner(cycle="V")`` applies for the hierarchies
 of :class:`mkgrid.linalg.MultigridSolver` (PyAMG's ``MultilevelSolver.solve``
 with ``maxiter=1`` and a zero initial guess, its recursive ``__solve``):
@@ -13,14 +13,8 @@ on every level but the coarsest
 
 and on the coarsest level a solve with the sparse LU factors that
 :func:`scipy.sparse.linalg.splu` computes for PyAMG's ``"splu"`` coarse solver.
-
 Why: at small and medium grids PyAMG's cycle costs its Python overhead
-(measured 0.77 ms per cycle at :math:`65^2` vertices).  Here the whole cycle
-is one call into compiled code: 0.21 ms there, what its arithmetic costs (a
-Gauss-Seidel sweep is bound by the latency of its chain of dependent additions
-and divisions, 60 us at :math:`65^2`, as long as PyAMG's own sweep), plus a
-few microseconds of dispatch.  See ``benchmarks/vcycle.py``.
-
+(measured 0.77 ms per cycle at :math:`65^2` vertices against 0.21 ms here).
 Equality: the sweeps, the residual and the products with :math:`P` and
 :math:`R` are the loops of PyAMG's ``amg_core.gauss_seidel`` and SciPy's
 ``csr_matvec`` in the same order (no fused multiply-adds: numba compiles
@@ -29,12 +23,39 @@ the same factors :math:`P_r A P_c = L U`, applied by plain column-oriented
 triangular solves instead of SuperLU's supernodal ones, which sum in another
 order (differences of a few units in the last place on the coarsest grid,
 carried up to the finest as relative differences of order :math:`10^{-15}`).
+It runs for matrices that are no stencils of the grid (then the hierarchy is
+SciPy's products).
+
+**The stencil hierarchy**, :class:`StencilHierarchy` (the default), stores every
+level as a stencil of its vertex grid and does all of a solve compiled:
+
+* the Galerkin products :math:`P^T A P` as a fixed tensor contraction
+  (:func:`galerkin`, parallel over coarse grid lines): the structure of SciPy's
+  ``P.T @ A @ P``, its values to rounding, 4-6x less set-up time than SciPy's
+  two sparse products per level at 1025^2, 81^3 and 129^3;
+* :math:`P` and :math:`R = P^T` applied matrix-free (bit for bit SciPy's CSR
+  products);
+* the smoother: multicolour Gauss-Seidel (parallel; its colour classes are
+  independent sets) or PyAMG's lexicographic sweeps (with the same matrices
+  :class:`CompiledVCycle`'s cycle bit for bit, but for the coarsest solve);
+* SciPy's BiCGSTAB algorithm in one call (:func:`krylov_bicgstab`), its vector
+  operations fused with their reductions, parallel.
+
+Measured (``benchmarks/vcycle.py``, 2 cores, on the first Newton matrix, to
+rtol 1e-8, against SciPy's products + :class:`CompiledVCycle` + SciPy's
+``bicgstab``): set-up 17.6 -> 11.1 ms at 257^2, 351 -> 81 ms at 1025^2,
+47 -> 23 ms at 41^3, 460 -> 91 ms at 81^3, 1897 -> 324 ms at 129^3; one cycle
+3.8 -> 2.3, 58.9 -> 32.5, 5.8 -> 4.9, 44.7 -> 32.6, 181 -> 138 ms; BiCGSTAB
+iterations 8 -> 5, 8 -> 5, 6 -> 5, 6 -> 5, 7 -> 5; a solve 79 -> 32, 1344 ->
+421, 91 -> 67, 757 -> 459, 3565 -> 1820 ms.
 
 Imported only when numba is installed.
 """
 
 from __future__ import annotations
 
+import sys
+import weakref
 from functools import cache
 
 import numpy as np
@@ -42,7 +63,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numba import njit, prange
 
-__all__ = ["CompiledVCycle"]
+__all__ = ["CompiledVCycle", "StencilHierarchy", "StencilVCycle", "warm_up"]
 
 # Layout of the hierarchy.  The finest level's CSR arrays are passed as they are (the largest: copying them would
 # cost memory and set-up time); the smaller ones are packed: their index arrays concatenated into one int64 array
@@ -432,7 +453,7 @@ def csr_stencil_pass(indptr, indices, data, shape, pos, m, vals, used, scatter):
     Every entry must couple grid neighbours (``|d| <= 1`` per axis, the neighbour inside the grid: an offset of one
     from the end of a grid line to the start of the next is refused).  ``used[line]`` gets the bit mask of the codes
     of the line's entries; with ``scatter``, ``vals[i m + pos[code]]`` the values (duplicates summed in storage
-    order).  Returns the number of entries that couple no neighbours.
+    order).  Returns the number of entries that couple no neighbours, or whose code has ``pos[code] < 0``.
 
     Why so involved: decoding and checking each of 10^7 entries costs 4x a matrix-vector product.  A stencil's rows
     repeat one pattern of column offsets (the interior rows, and runs of boundary rows), so each line remembers the
@@ -485,6 +506,10 @@ def csr_stencil_pass(indptr, indices, data, shape, pos, m, vals, used, scatter):
                     ok = False
                     continue
                 code = 9 * dx + 3 * dy + dz + 13
+                if pos[code] < 0:  # a code the caller has no column for
+                    nbad += 1
+                    ok = False
+                    continue
                 pmask |= 1 << code
                 lox, hix, loy, hiy = min(lox, dx), max(hix, dx), min(loy, dy), max(hiy, dy)
                 loz, hiz = min(loz, dz), max(hiz, dz)
@@ -782,15 +807,16 @@ _CHUNK = 4096  # rows per parallel task of the row-wise loops (and per partial s
 
 
 @njit(**_JIT)
-def stencil_residual_rows(vals, off, m, var, n1, n2, x, b, r, pad, lo, hi):
-    """``r = b - A x`` on rows ``lo .. hi - 1``, the product summed in storage order (as :func:`matvec`)."""
+def stencil_residual_rows(vals, off, m, var, n1, n2, x, b, r, pad, lo, hi, sub=True):
+    """``r = b - A x`` (``sub``; else ``r = A x``) on rows ``lo .. hi - 1``, the product summed in storage order
+    (as :func:`matvec`)."""
     if var == _V9:
         for i in range(lo, hi):
             s = 0.0
             for dy in range(-1, 2):
                 for dz in range(-1, 2):
                     s += vals[i * 9 + 3 * dy + dz + 4] * x[pad + i + dy * n2 + dz]
-            r[i] = b[i] - s
+            r[i] = b[i] - s if sub else s
     elif var == _V27:
         s0 = n1 * n2
         for i in range(lo, hi):
@@ -799,14 +825,14 @@ def stencil_residual_rows(vals, off, m, var, n1, n2, x, b, r, pad, lo, hi):
                 for dy in range(-1, 2):
                     for dz in range(-1, 2):
                         s += vals[i * 27 + 9 * dx + 3 * dy + dz + 13] * x[pad + i + dx * s0 + dy * n2 + dz]
-            r[i] = b[i] - s
+            r[i] = b[i] - s if sub else s
     else:
         for i in range(lo, hi):
             s = 0.0
             q = i * m
             for k in range(m):
                 s += vals[q + k] * x[pad + i + off[k]]
-            r[i] = b[i] - s
+            r[i] = b[i] - s if sub else s
 
 
 @njit(**_PJIT)
@@ -893,6 +919,109 @@ def prolong_add_seq(e, cpad, c1, c2, h0, h1, h2, x, fpad, f0, f1, f2):
         _prolong_line(e, cpad, c1, c2, h0, h1, h2, x, fpad, f1, f2, xy)
 
 
+# ---- the multicolour cycle's level steps, fused -----------------------------------------------------------------
+#
+# Down: relax the even outer elements (planes in 3-D, lines in 2-D); relax each odd one and at once compute its
+# residual (its neighbours of the other parity are done) while its rows are in cache; then the residual of the even
+# ones and, right after, the restriction of the coarse elements that need no other fine residual.  Up: prolongate the
+# correction onto the even elements; add it onto each odd one and relax that at once; relax the even ones.  The same
+# operations in the same order per row as the separate kernels (bit for bit), in three parallel loops instead of
+# five, and the residual and the correction of half the rows without another pass over memory.
+
+
+@njit(cache=True, inline="always")
+def _outer_halved(n0, h0, h1):
+    """Whether the outer axis (axis 0 in 3-D, 1 in 2-D) is halved."""
+    return h0 if n0 > 1 else h1
+
+
+@njit(**_JIT)
+def _restrict_outer(r, f0, f1, f2, h0, h1, h2, bc, c0, c1, c2, U):
+    """The restriction onto the coarse lines of coarse outer element ``U``."""
+    if c0 > 1:
+        for XY in range(U * c1, (U + 1) * c1):
+            _restrict_line(r, f0, f1, f2, h0, h1, h2, bc, c1, c2, XY)
+    else:
+        _restrict_line(r, f0, f1, f2, h0, h1, h2, bc, c1, c2, U)
+
+
+@njit(**_JIT)
+def _down_odd(vals, off, m, c, var, x, b, r, pad, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2, u, sout, nmid, smid, nin):
+    _mc_slab(vals, off, m, c, var, x, b, pad, n1, n2, u * sout, nmid, smid, nin, 0)
+    stencil_residual_rows(vals, off, m, var, n1, n2, x, b, r, pad, u * sout, (u + 1) * sout)
+    if not _outer_halved(n0, h0, h1):
+        _restrict_outer(r, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2, u)
+
+
+@njit(**_JIT)
+def _down_even(vals, off, m, var, x, b, r, pad, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2, u, sout):
+    stencil_residual_rows(vals, off, m, var, n1, n2, x, b, r, pad, u * sout, (u + 1) * sout)
+    _restrict_outer(r, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2, u // 2 if _outer_halved(n0, h0, h1) else u)
+
+
+@njit(**_PJIT)
+def mc_down_par(vals, off, m, c, var, x, b, r, pad, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2):
+    """Pre-smooth ``A x = b`` from ``x = 0`` (multicolour, forward; ``x`` must be zero), ``r = b - A x`` and
+    ``bc = R r``, parallel over planes."""
+    nout, sout, nmid, smid, nin = _outer(n0, n1, n2)
+    for u in prange((nout + 1) // 2):
+        _mc_slab(vals, off, m, c, var, x, b, pad, n1, n2, 2 * u * sout, nmid, smid, nin, 0)
+    for u in prange(nout // 2):
+        _down_odd(vals, off, m, c, var, x, b, r, pad, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2, 2 * u + 1, sout, nmid,
+                  smid, nin)
+    for u in prange((nout + 1) // 2):
+        _down_even(vals, off, m, var, x, b, r, pad, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2, 2 * u, sout)
+
+
+@njit(**_JIT)
+def mc_down_seq(vals, off, m, c, var, x, b, r, pad, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2):
+    """:func:`mc_down_par` on one thread."""
+    nout, sout, nmid, smid, nin = _outer(n0, n1, n2)
+    for u in range((nout + 1) // 2):
+        _mc_slab(vals, off, m, c, var, x, b, pad, n1, n2, 2 * u * sout, nmid, smid, nin, 0)
+    for u in range(nout // 2):
+        _down_odd(vals, off, m, c, var, x, b, r, pad, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2, 2 * u + 1, sout, nmid,
+                  smid, nin)
+    for u in range((nout + 1) // 2):
+        _down_even(vals, off, m, var, x, b, r, pad, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2, 2 * u, sout)
+
+
+@njit(**_JIT)
+def _prolong_outer(e, cpad, c1, c2, h0, h1, h2, x, fpad, f0, f1, f2, u):
+    """The prolongation onto the fine lines of fine outer element ``u``."""
+    if f0 > 1:
+        for xy in range(u * f1, (u + 1) * f1):
+            _prolong_line(e, cpad, c1, c2, h0, h1, h2, x, fpad, f1, f2, xy)
+    else:
+        _prolong_line(e, cpad, c1, c2, h0, h1, h2, x, fpad, f1, f2, u)
+
+
+@njit(**_PJIT)
+def mc_up_par(vals, off, m, c, var, x, b, pad, n0, n1, n2, h0, h1, h2, e, cpad, c1, c2):
+    """``x += P e``, then post-smooth (multicolour, backward), parallel over planes."""
+    nout, sout, nmid, smid, nin = _outer(n0, n1, n2)
+    for u in prange((nout + 1) // 2):
+        _prolong_outer(e, cpad, c1, c2, h0, h1, h2, x, pad, n0, n1, n2, 2 * u)
+    for u in prange(nout // 2):
+        _prolong_outer(e, cpad, c1, c2, h0, h1, h2, x, pad, n0, n1, n2, 2 * u + 1)
+        _mc_slab(vals, off, m, c, var, x, b, pad, n1, n2, (2 * u + 1) * sout, nmid, smid, nin, 1)
+    for u in prange((nout + 1) // 2):
+        _mc_slab(vals, off, m, c, var, x, b, pad, n1, n2, 2 * u * sout, nmid, smid, nin, 1)
+
+
+@njit(**_JIT)
+def mc_up_seq(vals, off, m, c, var, x, b, pad, n0, n1, n2, h0, h1, h2, e, cpad, c1, c2):
+    """:func:`mc_up_par` on one thread."""
+    nout, sout, nmid, smid, nin = _outer(n0, n1, n2)
+    for u in range((nout + 1) // 2):
+        _prolong_outer(e, cpad, c1, c2, h0, h1, h2, x, pad, n0, n1, n2, 2 * u)
+    for u in range(nout // 2):
+        _prolong_outer(e, cpad, c1, c2, h0, h1, h2, x, pad, n0, n1, n2, 2 * u + 1)
+        _mc_slab(vals, off, m, c, var, x, b, pad, n1, n2, (2 * u + 1) * sout, nmid, smid, nin, 1)
+    for u in range((nout + 1) // 2):
+        _mc_slab(vals, off, m, c, var, x, b, pad, n1, n2, 2 * u * sout, nmid, smid, nin, 1)
+
+
 # ---- the stencil V-cycle ---------------------------------------------------------------------------------------------
 
 
@@ -942,8 +1071,17 @@ def stencil_vcycle(b, out, vals, ints, table, lu_ints, lu_reals, lu_table, work,
         x = out if k == 0 else work[T[k, _LXST]:T[k, _LXST] + n + 2 * pad]
         bk = b if k == 0 else work[T[k, _LBST]:T[k, _LBST] + n]
         r = work[T[k, _LRST]:T[k, _LRST] + n]
-        _st_down(A, off, m, T[k, _LC], T[k, _LVAR], x, bk, r, pad, T[k, _LS0], T[k, _LS1], T[k, _LS2], kind, par)
         bc = work[T[k + 1, _LBST]:T[k + 1, _LBST] + T[k + 1, _LN]]
+        if kind == 0:
+            x[:] = 0.0
+            args = (A, off, m, T[k, _LC], T[k, _LVAR], x, bk, r, pad, T[k, _LS0], T[k, _LS1], T[k, _LS2],
+                    T[k, _LH0], T[k, _LH1], T[k, _LH2], bc, T[k + 1, _LS0], T[k + 1, _LS1], T[k + 1, _LS2])
+            if par:
+                mc_down_par(*args)
+            else:
+                mc_down_seq(*args)
+            continue
+        _st_down(A, off, m, T[k, _LC], T[k, _LVAR], x, bk, r, pad, T[k, _LS0], T[k, _LS1], T[k, _LS2], kind, par)
         args = (r, T[k, _LS0], T[k, _LS1], T[k, _LS2], T[k, _LH0], T[k, _LH1], T[k, _LH2], bc,
                 T[k + 1, _LS0], T[k + 1, _LS1], T[k + 1, _LS2])
         if par:
@@ -969,6 +1107,14 @@ def stencil_vcycle(b, out, vals, ints, table, lu_ints, lu_reals, lu_table, work,
         x = out if k == 0 else work[T[k, _LXST]:T[k, _LXST] + n + 2 * pad]
         bk = b if k == 0 else work[T[k, _LBST]:T[k, _LBST] + n]
         e = work[T[k + 1, _LXST]:T[k + 1, _LXST] + T[k + 1, _LN] + 2 * T[k + 1, _LPAD]]
+        if kind == 0:
+            up = (A, off, m, T[k, _LC], T[k, _LVAR], x, bk, pad, T[k, _LS0], T[k, _LS1], T[k, _LS2],
+                  T[k, _LH0], T[k, _LH1], T[k, _LH2], e, T[k + 1, _LPAD], T[k + 1, _LS1], T[k + 1, _LS2])
+            if par:
+                mc_up_par(*up)
+            else:
+                mc_up_seq(*up)
+            continue
         args = (e, T[k + 1, _LPAD], T[k + 1, _LS1], T[k + 1, _LS2], T[k, _LH0], T[k, _LH1], T[k, _LH2], x, pad,
                 T[k, _LS0], T[k, _LS1], T[k, _LS2])
         if par:
@@ -978,7 +1124,7 @@ def stencil_vcycle(b, out, vals, ints, table, lu_ints, lu_reals, lu_table, work,
         _st_up(A, off, m, T[k, _LC], T[k, _LVAR], x, bk, pad, T[k, _LS0], T[k, _LS1], T[k, _LS2], kind, par)
 
 
-# ---- BiCGSTAB --------------------------------------------------------------------------------------------------------
+# ---- BiCGSTAB -------------------------------------------------------------------------------------------------------
 #
 # SciPy's ``bicgstab`` (scipy/sparse/linalg/_isolve/iterative.py) step by step, with the preconditioner the stencil
 # V-cycle, in one compiled call.  Why: SciPy's loop makes a dozen passes over vectors per iteration (temporaries of
@@ -987,6 +1133,11 @@ def stencil_vcycle(b, out, vals, ints, table, lu_ints, lu_reals, lu_table, work,
 # Elementwise operations round as NumPy's (no fused multiply-adds); the reductions sum each chunk of _CHUNK rows in
 # four interleaved partial sums and the chunks in order -- another order than BLAS, so the iterates agree with
 # SciPy's to rounding, and do not depend on the number of threads.
+#
+# The matrix ``op = (mode, indptr, indices, data, vals, off, m, var, n1, n2)`` is applied as CSR (``mode`` 0, SciPy's
+# ``csr_matvec`` sums) or in the stencil format (``mode`` 1: the same sums, the zeros of absent neighbours adding
+# nothing; no column indices to stream: 1.4x less memory traffic, which bounds the product on two threads).  The
+# vectors it is applied to are padded (``x[pad + j]``).
 
 
 @njit(cache=True, inline="always")
@@ -1006,30 +1157,34 @@ def _dot4(u, v, lo, hi):
     return (s0 + s1) + (s2 + s3)
 
 
-@njit(cache=True, inline="always")
-def _csr_rows(indptr, indices, data, x, xoff, y, lo, hi):
-    """``y = A x`` on rows ``lo .. hi - 1``, reading ``x[xoff + j]`` (SciPy's ``csr_matvec`` sums)."""
-    for i in range(lo, hi):
-        s = 0.0
-        for jj in range(indptr[i], indptr[i + 1]):
-            s += data[jj] * x[xoff + indices[jj]]
-        y[i] = s
+@njit(**_JIT)
+def _apply(op, x, pad, y, lo, hi):
+    """``y = A x`` on rows ``lo .. hi - 1``, ``x`` padded by ``pad``."""
+    mode, indptr, indices, data, vals, off, m, var, n1, n2 = op
+    if mode == 0:
+        for i in range(lo, hi):
+            s = 0.0
+            for jj in range(_u(indptr[i]), _u(indptr[i + 1])):  # unsigned: no wrap-around test (measured 2x)
+                s += data[jj] * x[_u(pad + indices[jj])]
+            y[i] = s
+    else:
+        stencil_residual_rows(vals, off, m, var, n1, n2, x, y, y, pad, lo, hi, False)
 
 
 @njit(cache=True, inline="always")
-def _k_matvec_dots(ch, indptr, indices, data, x, xoff, y, u, part):
+def _k_matvec_dots(ch, op, x, pad, y, u, part):
     n = y.size
     lo, hi = ch * _CHUNK, min(n, (ch + 1) * _CHUNK)
-    _csr_rows(indptr, indices, data, x, xoff, y, lo, hi)
+    _apply(op, x, pad, y, lo, hi)
     part[ch, 0] = _dot4(y, u, lo, hi)
     part[ch, 1] = _dot4(y, y, lo, hi)
 
 
 @njit(cache=True, inline="always")
-def _k_residual_norm(ch, indptr, indices, data, x, b, r, part):
+def _k_residual_norm(ch, op, x, pad, b, r, part):
     n = r.size
     lo, hi = ch * _CHUNK, min(n, (ch + 1) * _CHUNK)
-    _csr_rows(indptr, indices, data, x, 0, r, lo, hi)
+    _apply(op, x, pad, r, lo, hi)
     for i in range(lo, hi):
         r[i] = b[i] - r[i]
     part[ch, 0] = _dot4(r, r, lo, hi)
@@ -1056,8 +1211,8 @@ def _k_update(ch, alpha, phat, omega, shat, pad, t, x, r, rt, part):
     n = r.size
     lo, hi = ch * _CHUNK, min(n, (ch + 1) * _CHUNK)
     for i in range(lo, hi):
-        x[i] += alpha * phat[pad + i]
-        x[i] += omega * shat[pad + i]
+        x[pad + i] += alpha * phat[pad + i]
+        x[pad + i] += omega * shat[pad + i]
         r[i] -= omega * t[i]
     part[ch, 0] = _dot4(r, r, lo, hi)
     part[ch, 1] = _dot4(rt, r, lo, hi)
@@ -1065,21 +1220,20 @@ def _k_update(ch, alpha, phat, omega, shat, pad, t, x, r, rt, part):
 
 @njit(cache=True, inline="always")
 def _k_add(ch, alpha, phat, pad, x):
-    n = x.size
-    for i in range(ch * _CHUNK, min(n, (ch + 1) * _CHUNK)):
-        x[i] += alpha * phat[pad + i]
+    for i in range(ch * _CHUNK, min(phat.size - 2 * pad, (ch + 1) * _CHUNK)):
+        x[pad + i] += alpha * phat[pad + i]
 
 
 @njit(**_PJIT)
-def _p_matvec_dots(indptr, indices, data, x, xoff, y, u, part):
+def _p_matvec_dots(op, x, pad, y, u, part):
     for ch in prange(part.shape[0]):
-        _k_matvec_dots(ch, indptr, indices, data, x, xoff, y, u, part)
+        _k_matvec_dots(ch, op, x, pad, y, u, part)
 
 
 @njit(**_PJIT)
-def _p_residual_norm(indptr, indices, data, x, b, r, part):
+def _p_residual_norm(op, x, pad, b, r, part):
     for ch in prange(part.shape[0]):
-        _k_residual_norm(ch, indptr, indices, data, x, b, r, part)
+        _k_residual_norm(ch, op, x, pad, b, r, part)
 
 
 @njit(**_PJIT)
@@ -1116,30 +1270,40 @@ def _total(part, col):
 
 
 @njit(**_JIT)
-def _matvec_dots(indptr, indices, data, x, xoff, y, u, part, par):
-    """``y = A x[xoff:]``; ``part[:, 0]``, ``part[:, 1]``: partial sums of ``<y, u>`` and ``<y, y>``."""
+def _matvec_dots(op, x, pad, y, u, part, par):
+    """``y = A x``; ``part[:, 0]``, ``part[:, 1]``: partial sums of ``<y, u>`` and ``<y, y>``."""
     if par:
-        _p_matvec_dots(indptr, indices, data, x, xoff, y, u, part)
+        _p_matvec_dots(op, x, pad, y, u, part)
     else:
         for ch in range(part.shape[0]):
-            _k_matvec_dots(ch, indptr, indices, data, x, xoff, y, u, part)
+            _k_matvec_dots(ch, op, x, pad, y, u, part)
 
 
 @njit(**_JIT)
-def residual_norm(indptr, indices, data, x, b, r, part, par):
-    """``r = b - A x`` and ``|r|`` (SciPy's product; the norm summed as the Krylov reductions)."""
+def _residual_norm(op, x, pad, b, r, part, par):
+    """``r = b - A x`` (SciPy's product); returns ``<r, r>``, summed as the Krylov reductions."""
     if par:
-        _p_residual_norm(indptr, indices, data, x, b, r, part)
+        _p_residual_norm(op, x, pad, b, r, part)
     else:
         for ch in range(part.shape[0]):
-            _k_residual_norm(ch, indptr, indices, data, x, b, r, part)
-    return np.sqrt(_total(part, 0))
+            _k_residual_norm(ch, op, x, pad, b, r, part)
+    return _total(part, 0)
+
+
+def krylov_workspace(n: int, pad: int, work: int) -> np.ndarray:
+    """The vectors of :func:`krylov_bicgstab` for ``n`` unknowns (and the cycle's ``work``), in one NumPy array.
+
+    Why from NumPy, and reused by :class:`StencilHierarchy`: first touching fresh memory costs page faults, 20-30
+    ms per 75 MB here (2x a matrix-vector product at 1025^2), and NumPy asks for huge pages where numba's allocator
+    does not.
+    """
+    return np.empty(3 * (n + 2 * pad) + 5 * n + work)
 
 
 @njit(**_JIT)
-def krylov_bicgstab(indptr, indices, data, b, x, rtol, maxiter, vals, ints, table, lu_ints, lu_reals, lu_table,
-                    kind, par):
-    """SciPy's ``bicgstab(A, b, x0=x, rtol=rtol, atol=0, maxiter=maxiter, M=V-cycle)``, ``x`` updated in place.
+def krylov_bicgstab(op, b, x0, rtol, maxiter, vals, ints, table, lu_ints, lu_reals, lu_table, kind, par, ws):
+    """SciPy's ``bicgstab(A, b, x0=x0, rtol=rtol, atol=0, maxiter=maxiter, M=V-cycle)``; ``x0`` is overwritten with
+    the solution, ``ws`` (:func:`krylov_workspace`) with the iteration's vectors.
 
     Returns ``(info, iterations, relres)``: SciPy's ``info`` (0 converged, ``maxiter`` not, -10 / -11 breakdowns
     of rho / omega), the number of completed iterations (the calls SciPy would make to a callback) and the true
@@ -1149,31 +1313,32 @@ def krylov_bicgstab(indptr, indices, data, b, x, rtol, maxiter, vals, ints, tabl
     nch = (n + _CHUNK - 1) // _CHUNK
     part = np.zeros((nch, 2))
     pad = table[0, _LPAD]
-    work = np.empty(table[-1, _LRST] + table[-1, _LN])
+    np_ = n + 2 * pad
+    x, phat, shat = ws[:np_], ws[np_:2 * np_], ws[2 * np_:3 * np_]
+    q = 3 * np_
+    r, rt, p, v, t = ws[q:q + n], ws[q + n:q + 2 * n], ws[q + 2 * n:q + 3 * n], ws[q + 3 * n:q + 4 * n], \
+        ws[q + 4 * n:q + 5 * n]
+    work = ws[q + 5 * n:]
     for ch in range(nch):
         part[ch, 0] = _dot4(b, b, ch * _CHUNK, min(n, (ch + 1) * _CHUNK))
     bnrm2 = np.sqrt(_total(part, 0))
     if bnrm2 == 0.0:
-        x[:] = 0.0
+        x0[:] = 0.0
         return 0, 0, 0.0
     atol = rtol * bnrm2
     rhotol = np.finfo(np.float64).eps ** 2
     omegatol = rhotol
-    r = np.empty(n)
-    if np.any(x != 0.0):
-        residual_norm(indptr, indices, data, x, b, r, part, par)
-        rr = _total(part, 0)
+    x[:] = 0.0
+    x[pad:pad + n] = x0
+    if np.any(x0 != 0.0):
+        rr = _residual_norm(op, x, pad, b, r, part, par)
     else:
         r[:] = b
         rr = _total(part, 0)  # the partial sums of <b, b> are still in part
     rn = np.sqrt(rr)
-    rt = r.copy()
+    rt[:] = r
     rho_r = rr  # <r~, r> with r~ = r
-    p = np.empty(n)
-    v = np.empty(n)
-    t = np.empty(n)
-    phat = np.zeros(n + 2 * pad)
-    shat = np.zeros(n + 2 * pad)
+    phat[:pad] = phat[n + pad:] = shat[:pad] = shat[n + pad:] = 0.0  # the cycle writes the rest
     rho_prev = omega = alpha = 0.0
     info, count = maxiter, maxiter
     for iteration in range(maxiter):
@@ -1197,7 +1362,7 @@ def krylov_bicgstab(indptr, indices, data, b, x, rtol, maxiter, vals, ints, tabl
         else:
             p[:] = r
         stencil_vcycle(p, phat, vals, ints, table, lu_ints, lu_reals, lu_table, work, kind)
-        _matvec_dots(indptr, indices, data, phat, pad, v, rt, part, par)
+        _matvec_dots(op, phat, pad, v, rt, part, par)
         rv = _total(part, 0)
         if rv == 0.0:
             info, count = -11, iteration
@@ -1217,7 +1382,7 @@ def krylov_bicgstab(indptr, indices, data, b, x, rtol, maxiter, vals, ints, tabl
             info, count = 0, iteration
             break
         stencil_vcycle(r, shat, vals, ints, table, lu_ints, lu_reals, lu_table, work, kind)
-        _matvec_dots(indptr, indices, data, shat, pad, t, r, part, par)
+        _matvec_dots(op, shat, pad, t, r, part, par)
         omega = _total(part, 0) / _total(part, 1)
         if par:
             _p_update(alpha, phat, omega, shat, pad, t, x, r, rt, part)
@@ -1227,7 +1392,8 @@ def krylov_bicgstab(indptr, indices, data, b, x, rtol, maxiter, vals, ints, tabl
         rn = np.sqrt(_total(part, 0))
         rho_r = _total(part, 1)
         rho_prev = rho
-    relres = residual_norm(indptr, indices, data, x, b, r, part, par) / bnrm2
+    x0[:] = x[pad:pad + n]
+    relres = np.sqrt(_residual_norm(op, x, pad, b, r, part, par)) / bnrm2
     return info, count, relres
 
 
@@ -1295,6 +1461,10 @@ class StencilHierarchy:
     parallel : bool, optional
         Run the levels of at least :data:`PARALLEL_MIN_ROWS` rows on all of numba's threads (default: where there is
         more than one).
+    recycle : StencilHierarchy, optional
+        The hierarchy of the same grid this one replaces: its memory is reused where nothing refers to it any more
+        (first touching fresh memory costs 20-50 ms per 75 MB here; see :func:`krylov_workspace`).  It may not be
+        applied afterwards.
 
     Raises
     ------
@@ -1311,7 +1481,8 @@ class StencilHierarchy:
     41^3, ``benchmarks/vcycle.py``).
     """
 
-    def __init__(self, A, cells, sequence, smoother: str = "multicolour", parallel: bool | None = None):
+    def __init__(self, A, cells, sequence, smoother: str = "multicolour", parallel: bool | None = None,
+                 recycle: StencilHierarchy | None = None):
         if smoother not in ("multicolour", "lexicographic"):
             raise ValueError(f"smoother must be 'multicolour' or 'lexicographic', got {smoother!r}")
         A = _as_csr(A)
@@ -1350,7 +1521,18 @@ class StencilHierarchy:
         pads = [int(np.abs(o).max()) for o in offs]
         vst = np.concatenate([[0], np.cumsum([s * m for s, m in zip(sizes, ms, strict=True)])])
         ost = np.concatenate([[0], np.cumsum(ms)])
-        vals = np.empty(int(vst[-1]))
+        vals, spares = None, []
+        if recycle is not None:  # the buffers of the hierarchy this one replaces, where nothing else uses them
+            for buf in [recycle._vals] + recycle._buffers:
+                # referenced by the list, the loop variable, getrefcount's argument and recycle: by nothing else
+                if vals is None and buf is not None and buf.size == vst[-1] and sys.getrefcount(buf) <= 4:
+                    vals = buf
+                elif buf is not None and buf is not recycle._vals:
+                    spares.append(buf)
+            if vals is not None and vals is recycle._vals:
+                recycle._vals = None  # that hierarchy cannot be applied any more (rather than with these values)
+        if vals is None:
+            vals = np.empty(int(vst[-1]))
         pos[codes] = np.arange(codes.size)
         _call(big, csr_stencil_pass, indptr, indices, data, shape_a, pos, ms[0], vals[:vst[1]], used, True)
         for k in range(len(sequence)):
@@ -1358,6 +1540,9 @@ class StencilHierarchy:
                   np.array(shapes[k], dtype=np.int64), halved[k], np.array(shapes[k + 1], dtype=np.int64),
                   vals[vst[k + 1]:vst[k + 2]])
         self.parallel = par
+        self._source = weakref.ref(A)  # to recognise it in :meth:`operator` (a reference would keep it alive)
+        self._ws = None  # the workspace of :meth:`bicgstab`, kept between solves (see :func:`krylov_workspace`)
+        self._buffers = spares[-2:]
         self._vals, self._codes, self._offs, self._shapes = vals, level_codes, offs, shapes
         self._vst, self._ms, self._sizes = vst, ms, sizes
         L = len(sequence)
@@ -1386,6 +1571,7 @@ class StencilHierarchy:
                 table[k, _LBST], at = at, at + sizes[k]
             table[k, _LRST], at = at, at + sizes[k]
         self._ints = np.concatenate(offs)
+        self._work_size = int(table[-1, _LRST] + table[-1, _LN])
         self._table = table
         self._kind = 0 if smoother == "multicolour" else 1
         self.smoother = smoother
@@ -1424,7 +1610,7 @@ class StencilHierarchy:
 
     def work(self) -> np.ndarray:
         """A work array for :func:`stencil_vcycle` (one per concurrent cycle)."""
-        return np.empty(int(self._table[-1, _LRST] + self._table[-1, _LN]))
+        return np.empty(self._work_size)
 
     def vcycle(self, b, out=None, work=None) -> np.ndarray:
         """``M b``: one V-cycle from zero; returns the finest level's padded vector (``[pad:pad + n]`` the result)."""
@@ -1438,23 +1624,70 @@ class StencilHierarchy:
         """The V-cycle as a :class:`~scipy.sparse.linalg.LinearOperator` (for SciPy's Krylov solvers)."""
         return StencilVCycle(self)
 
+    def operator(self, A) -> tuple:
+        """``A`` prepared for :meth:`bicgstab`: in the stencil format where it is a stencil with the finest level's
+        codes (the finest level itself where ``A`` is the matrix the hierarchy was built from), else CSR.
+
+        Why convert a new matrix (one pass, about 1.5 products): the Krylov iteration applies it twice per
+        iteration, and the stencil format streams 1.4x fewer bytes (measured 2x faster on two threads at 1025^2,
+        where the CSR product is bound by memory bandwidth).
+        """
+        A = _as_csr(A)
+        n, m = self._sizes[0], self._ms[0]
+        indptr, indices = np.ascontiguousarray(A.indptr), np.ascontiguousarray(A.indices)
+        data = np.ascontiguousarray(A.data, dtype=np.float64)
+        shape = self._shapes[0]
+        var = int(self._table[0, _LVAR])
+        if self._source() is A:
+            vals = self._vals[:self._vst[1]]
+        else:
+            pos = np.full(27, -1, dtype=np.int64)
+            pos[self._codes[0]] = np.arange(m)
+            vals = self._spare(n * m)
+            used = np.zeros(shape[0] * shape[1], dtype=np.int64)
+            if A.shape != (n, n) or _call(self.parallel and n >= PARALLEL_MIN_ROWS, csr_stencil_pass, indptr, indices,
+                                           data, np.array(shape, dtype=np.int64), pos, m, vals, used, True):
+                vals = None
+        mode = 0 if vals is None else 1
+        return (mode, indptr, indices, data, np.empty(0) if vals is None else vals, self._offs[0], m, var,
+                shape[1], shape[2])
+
+    def _spare(self, size: int) -> np.ndarray:
+        """A buffer for :meth:`operator`'s values: one it handed out before that nothing refers to any more, else a
+        new one (kept for later).  Why: first touching 75 MB of fresh memory costs 20-50 ms of page faults here,
+        and every Newton step converts a new matrix."""
+        for buf in self._buffers:
+            # referenced only by the list, the loop variable and getrefcount's argument: no operator uses it
+            if buf.size == size and sys.getrefcount(buf) <= 3:
+                return buf
+        buf = np.empty(size)
+        self._buffers = self._buffers[-1:] + [buf]  # at most two: the current operator's and the one being made
+        return buf
+
     def bicgstab(self, A, b, x0=None, rtol: float = 1e-10, maxiter: int = 200, parallel: bool | None = None):
         """SciPy's ``bicgstab(A, b, x0, rtol=rtol, atol=0, maxiter=maxiter, M=self.preconditioner())``, compiled.
 
-        ``A`` (CSR, any index type; it need not be the matrix the hierarchy was built from) is applied as stored.
-        Returns ``(x, iterations, relres, info)``: ``info`` as SciPy's, the completed iterations (SciPy's callback
-        count) and :math:`|b - A x| / |b|`.  The vector operations run on all threads where the hierarchy is
-        parallel and ``b`` has at least :data:`PARALLEL_MIN_ROWS` entries (``parallel`` overrides that).
+        ``A``: a matrix on the finest grid (CSR with any index type; it need not be the one the hierarchy was
+        built from), or :meth:`operator`'s preparation of one.  Returns ``(x, iterations, relres, info)``: ``info``
+        as SciPy's, the completed iterations (SciPy's callback count) and :math:`|b - A x| / |b|`.  The vector
+        operations run on all threads where the hierarchy is parallel and ``b`` has at least
+        :data:`PARALLEL_MIN_ROWS` entries (``parallel`` overrides that).
         """
+        op = A if isinstance(A, tuple) else self.operator(A)
+        b = np.ascontiguousarray(b, dtype=np.float64).reshape(-1)
         if parallel is None:
             parallel = self.parallel and b.size >= PARALLEL_MIN_ROWS
-        A = _as_csr(A)
-        b = np.ascontiguousarray(b, dtype=np.float64).reshape(-1)
         x = np.zeros(b.size) if x0 is None else np.array(x0, dtype=np.float64).reshape(-1)
-        info, count, relres = krylov_bicgstab(
-            np.ascontiguousarray(A.indptr), np.ascontiguousarray(A.indices), np.ascontiguousarray(A.data, np.float64),
-            b, x, float(rtol), int(maxiter), self._vals, self._ints, self._table, self._lu_ints, self._lu_reals,
-            self._lu_table, self._kind, bool(parallel))
+        # the workspace is taken while in use (a solve from another thread at the same time allocates its own)
+        ws, self._ws = self._ws, None
+        if ws is None or ws.size != 3 * (b.size + 2 * self.pad) + 5 * b.size + self._work_size:
+            ws = krylov_workspace(b.size, self.pad, self._work_size)
+        try:
+            info, count, relres = krylov_bicgstab(op, b, x, float(rtol), int(maxiter), self._vals, self._ints,
+                                                  self._table, self._lu_ints, self._lu_reals, self._lu_table,
+                                                  self._kind, bool(parallel), ws)
+        finally:
+            self._ws = ws
         return x, int(count), float(relres), int(info)
 
 

@@ -297,6 +297,8 @@ class MultigridSolver:
         if self._preconditioner is None or not self.reuse or stale:
             self._rebuild(B)
         fresh = [self._built_iterations == float("inf")]
+        # the matrix as the compiled BiCGSTAB applies it (after a rebuild from it: the hierarchy's finest level)
+        op = [self._stencil.operator(A) if self._stencil is not None else None]
         self.stats.setup_time += time.perf_counter() - t
 
         def solve(rhs, x0=None, rtol=1e-10):
@@ -309,11 +311,12 @@ class MultigridSolver:
             """
             t0 = time.perf_counter()
             b = np.asarray(rhs, dtype=float)
-            x, count, relres, info = self._bicgstab(A, b, x0, rtol)
+            x, count, relres, info = self._bicgstab(A, b, x0, rtol, op[0])
             if info != 0 and not fresh[0]:
                 self._rebuild(B)
                 fresh[0] = True
-                x, more, relres, info = self._bicgstab(A, b, x0, rtol)
+                op[0] = self._stencil.operator(A) if self._stencil is not None else None
+                x, more, relres, info = self._bicgstab(A, b, x0, rtol, op[0])
                 count += more
             if self._built_iterations == float("inf"):
                 self._built_iterations = count
@@ -334,13 +337,14 @@ class MultigridSolver:
 
     def _rebuild(self, A):
         """A fresh V-cycle for ``A``; which one is the class docstring's list, the first that applies."""
-        self._stencil = self._preconditioner = None
+        old, self._stencil, self._preconditioner = self._stencil, None, None
         cells, sequence = self._grid()
         if sequence and _compiled_vcycle_available() and self.smoother != "pyamg":
             from ._vcycle import StencilHierarchy
 
             try:
-                self._stencil = StencilHierarchy(A, cells, sequence, smoother=self.smoother, parallel=self.parallel)
+                self._stencil = StencilHierarchy(A, cells, sequence, smoother=self.smoother, parallel=self.parallel,
+                                                 recycle=old)
                 self._preconditioner = self._stencil.preconditioner()
             except ValueError as exc:  # no stencil of this grid (or an empty coarsest column): a CSR hierarchy
                 log.debug("stencil hierarchy not used: %s", exc)
@@ -356,11 +360,12 @@ class MultigridSolver:
         self._built_iterations = float("inf")
         self.stats.setups += 1
 
-    def _bicgstab(self, A, b, x0, rtol):
-        """``(x, iterations, relative residual, info)``: the compiled BiCGSTAB with the stencil cycle, else SciPy's."""
+    def _bicgstab(self, A, b, x0, rtol, op=None):
+        """``(x, iterations, relative residual, info)``: the compiled BiCGSTAB with the stencil cycle (``op``: ``A``
+        prepared by :meth:`mkgrid._vcycle.StencilHierarchy.operator`), else SciPy's."""
         if self._stencil is not None:
             with np.errstate(all="ignore"):
-                x, count, relres, info = self._stencil.bicgstab(A, b, x0, rtol, self.maxiter)
+                x, count, relres, info = self._stencil.bicgstab(A if op is None else op, b, x0, rtol, self.maxiter)
             if not (np.isfinite(relres) and np.all(np.isfinite(x))):
                 relres = float("inf")
             return x, count, relres, info

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import resource
 import time
@@ -306,18 +307,22 @@ def _threads(grid: Grid):
 
 
 def _startup() -> float:
-    """Import PyAMG and load the compiled kernels (start-up, not solve time); the seconds it took."""
+    """Import PyAMG and load the compiled kernels (start-up, not solve time); the seconds it took.
+
+    Each module's kernels are loaded once per process (compiled once per machine, numba's cache)."""
     t0 = time.perf_counter()
     preload()
     if available("numba"):
-        from .._evaluate import warm_up as warm_up_evaluate
-        from .._kernels import warm_up
-        from .._vcycle import warm_up as warm_up_vcycle
-
-        warm_up()
-        warm_up_vcycle()
-        warm_up_evaluate()
+        _warm_up_kernels()
     return time.perf_counter() - t0
+
+
+@functools.cache
+def _warm_up_kernels() -> None:
+    from .. import _assembly, _cellkernels, _evaluate, _kernels, _vcycle
+
+    for module in (_kernels, _vcycle, _evaluate, _assembly, _cellkernels):
+        module.warm_up()
 
 
 def _result(grid: Grid, method: str, opts, unit: Density, out, backend, coarse_history: list, estimate, timer: Timer,

@@ -43,7 +43,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..linalg import make_linear_solver
-from .driver import _bind, _estimate_tol, _nested_solve, _normalised, _result, _setup, _solve_level, _startup
+from .driver import _bind, _estimate_tol, _nested_solve, _normalised, _result, _setup, _solve_level, _startup, _threads
 from .estimate import estimate_error
 from .problem import Timer
 from .result import GridResult
@@ -120,41 +120,43 @@ def follow(densities: Iterable, *, n=80, dim: int | None = None, box=None, metho
         except InputError as exc:
             raise InputError(f"frame {index}: {exc}") from None
         unit, t_norm = _normalised(dens)
-        timer = Timer()
-        coarse_history: list = []
-        t0 = time.perf_counter()
-        out, backend, levels, t_fine = None, fine_backend, [], 0.0
-        for guess in _guess(fine_previous, extrapolate):
-            t1 = time.perf_counter()
-            out, _ = _solve_level(grid, unit, opts, guess, timer, backend=fine_backend)
-            t_fine += time.perf_counter() - t1
-            levels = [(grid, out)]
-            if out.converged:
-                break
-        if out is None or not out.converged:
-            t1 = time.perf_counter()
-            out, backend, levels = _nested_solve(grid, unit, opts, timer, coarse_history)
-            t_fine += time.perf_counter() - t1
-        estimate = None
-        if out.converged and coarse is not None:
-            solved = {g.cells: o for g, o in levels if o.converged}
-            coarse_out = solved.get(cells)
-            for guess in ([] if coarse_out is not None else _guess(coarse_previous, extrapolate)):
-                coarse_out, _ = _solve_level(coarse, unit, coarse_opts, guess, timer, backend=coarse_backend)
-                if coarse_out.converged:
+        # numba's parallel kernels on one thread for small grids, as in solve (not across the yield)
+        with _threads(grid):
+            timer = Timer()
+            coarse_history: list = []
+            t0 = time.perf_counter()
+            out, backend, levels, t_fine = None, fine_backend, [], 0.0
+            for guess in _guess(fine_previous, extrapolate):
+                t1 = time.perf_counter()
+                out, _ = _solve_level(grid, unit, opts, guess, timer, backend=fine_backend)
+                t_fine += time.perf_counter() - t1
+                levels = [(grid, out)]
+                if out.converged:
                     break
-            if coarse_out is None or not coarse_out.converged:
-                coarse_out, _, _ = _nested_solve(coarse, unit, coarse_opts, timer, [])
-            if coarse_out.converged:
-                estimate = estimate_error(out.state.vertices, coarse_out.state.vertices, grid, coarse)
-                coarse_previous = (coarse_previous + [coarse_out.state.v])[-2:]
-            else:
-                coarse_previous = []
-        wall = time.perf_counter() - t0
-        timings = {"normalisation": t_norm, "startup": t_start if index == 0 else 0.0, "wall_time": wall,
-                   "fine_iterations": t_fine}
-        result = _result(grid, method, opts, unit, out, backend, coarse_history, estimate, timer, timings,
-                         continuation_steps=sum(o.continuation_steps for _, o in levels), stacklevel=3)
+            if out is None or not out.converged:
+                t1 = time.perf_counter()
+                out, backend, levels = _nested_solve(grid, unit, opts, timer, coarse_history)
+                t_fine += time.perf_counter() - t1
+            estimate = None
+            if out.converged and coarse is not None:
+                solved = {g.cells: o for g, o in levels if o.converged}
+                coarse_out = solved.get(cells)
+                for guess in ([] if coarse_out is not None else _guess(coarse_previous, extrapolate)):
+                    coarse_out, _ = _solve_level(coarse, unit, coarse_opts, guess, timer, backend=coarse_backend)
+                    if coarse_out.converged:
+                        break
+                if coarse_out is None or not coarse_out.converged:
+                    coarse_out, _, _ = _nested_solve(coarse, unit, coarse_opts, timer, [])
+                if coarse_out.converged:
+                    estimate = estimate_error(out.state.vertices, coarse_out.state.vertices, grid, coarse)
+                    coarse_previous = (coarse_previous + [coarse_out.state.v])[-2:]
+                else:
+                    coarse_previous = []
+            wall = time.perf_counter() - t0
+            timings = {"normalisation": t_norm, "startup": t_start if index == 0 else 0.0, "wall_time": wall,
+                       "fine_iterations": t_fine}
+            result = _result(grid, method, opts, unit, out, backend, coarse_history, estimate, timer, timings,
+                             continuation_steps=sum(o.continuation_steps for _, o in levels), stacklevel=3)
         if result.converged:
             fine_previous = (fine_previous + [out.state.v])[-2:]
         yield result
