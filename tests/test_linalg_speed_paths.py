@@ -314,3 +314,45 @@ def test_the_krylov_products_agree_in_either_format(case):
     far = K.tolil()
     far[0, g.size - 1] = -1e-3
     assert H.operator(far.tocsr())[0] == 0
+
+
+def test_recycled_memory_is_never_shared_with_what_is_still_in_use():
+    g, K = CASES["2d-newton"]()
+    seq = _sequence(g)
+    b = np.ones(g.size)
+    K2 = (K + 0.01 * sp.identity(g.size, format="csr")).tocsr()
+    H1 = V.StencilHierarchy(K, g.cells, seq)
+    op = H1.operator(K)  # a view of H1's finest level: H1's memory stays H1's
+    H2 = V.StencilHierarchy(K2, g.cells, seq, recycle=H1)
+    assert H1._vals is not None and not np.shares_memory(H2._vals, H1._vals)
+    x_ref = V.StencilHierarchy(K, g.cells, seq).bicgstab(K, b, rtol=1e-10)[0]
+    assert np.array_equal(H1.bicgstab(op, b, rtol=1e-10)[0], x_ref)
+    del op
+    H3 = V.StencilHierarchy(K, g.cells, seq, recycle=H1)  # now nothing else uses H1's memory: taken over
+    assert H1._vals is None and np.array_equal(H3.bicgstab(K, b, rtol=1e-10)[0], x_ref)
+    # operator buffers: reused once the operator that had one is gone, never while it lives
+    op_a = H3.operator(K2)
+    op_b = H3.operator(K2)
+    assert not np.shares_memory(op_a[4], op_b[4])
+    ident = id(op_a[4])  # (the pool keeps that array alive: the same id is the same buffer)
+    del op_a
+    op_c = H3.operator(K2)
+    assert id(op_c[4]) == ident and not np.shares_memory(op_c[4], op_b[4])
+    assert np.array_equal(H3.bicgstab(op_c, b, rtol=1e-10)[0], H3.bicgstab(op_b, b, rtol=1e-10)[0])
+
+
+def test_multigrid_solver_reuse_and_rebuild_give_lus_solutions():
+    """Reuse (the V-cycle of an earlier matrix, a converted Krylov matrix) and rebuilds (recycled memory) change
+    the cost, never the answer."""
+    g, K = CASES["2d-newton"]()
+    rng = np.random.default_rng(0)
+    mg = MultigridSolver(g.cells, g.dim)
+    mats = [(K + s * sp.diags(rng.uniform(0, 1, g.size))).tocsr() for s in (0.0, 0.02, 0.04)]
+    for M in mats + mats[::-1]:
+        b = rng.normal(size=g.size)
+        x = mg.setup(M)(b, rtol=1e-11)
+        assert np.linalg.norm(x - DirectSolver().setup(M)(b)) <= 1e-8 * np.linalg.norm(x)
+    mg._last_iterations = 10 ** 6  # stale: the next set-up rebuilds, recycling the hierarchy's memory
+    x = mg.setup(mats[1])(np.ones(g.size), rtol=1e-11)
+    assert mg.stats.setups == 2
+    assert np.linalg.norm(x - DirectSolver().setup(mats[1])(np.ones(g.size))) <= 1e-8 * np.linalg.norm(x)

@@ -39,7 +39,7 @@ import numba
 import numpy as np
 from numba import njit
 
-from ._kernels import _vertex
+from ._kernels import _vertex, _vertex_2d
 
 __all__ = ["differences", "controls", "screen", "monotone_sum", "gauss_points", "inside", "blend", "drift",
            "single_threaded", "SERIAL_BELOW", "warm_up"]
@@ -156,34 +156,9 @@ def differences(v: np.ndarray, coordinates, constants):
 def _controls_2d(diag, cp, cm, f, sign_tol, value, controls, hess, constrained, source):
     # the closed form of _kernels.optimal_controls_2d, one vertex after the other, and the source term
     for i in range(f.shape[0]):
-        a, c = 1.0 + diag[i, 0], 1.0 + diag[i, 1]
-        best = -np.inf
-        bb = 0.0
-        sg = 0
-        for s in (1, -1):
-            b = cp[i, 0] if s > 0 else cm[i, 0]
-            mu = -0.5 * (a + c) + np.sqrt((0.5 * (a - c)) ** 2 + b * b + f[i])
-            t = a + c + 2.0 * mu
-            if s * (-b) >= -sign_tol * t and mu > best:
-                best, bb, sg = mu, b, s
-        if sg == 0:
-            bb = 0.0
-            best = -0.5 * (a + c) + np.sqrt((0.5 * (a - c)) ** 2 + f[i])
-            constrained[i] = True
-        else:
-            constrained[i] = False
-        t = a + c + 2.0 * best
-        a12 = -bb / t
-        if sg * a12 < 0:
-            a12 = 0.0
-        a11 = (c + best) / t
-        a22 = (a + best) / t
-        controls[i, 0, 0] = a11
-        controls[i, 1, 1] = a22
-        controls[i, 0, 1] = controls[i, 1, 0] = a12
-        hess[i, 0, 0], hess[i, 1, 1] = a, c
-        hess[i, 0, 1] = hess[i, 1, 0] = bb
-        value[i] = best
+        value[i], constrained[i] = _vertex_2d(diag[i, 0], diag[i, 1], cp[i, 0], cm[i, 0], f[i], sign_tol,
+                                              controls[i], hess[i])
+        a11, a22, a12 = controls[i, 0, 0], controls[i, 1, 1], controls[i, 0, 1]
         det = (a11 * a22 - a12 * a12) * f[i]
         source[i] = 2 * np.sqrt(det if det > 0.0 else 0.0)
 

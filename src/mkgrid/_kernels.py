@@ -368,6 +368,36 @@ def build_pattern(cells, offs):
             extra_src[:nextra].copy(), diagonal)
 
 
+@njit(cache=True, inline="always")
+def _vertex_2d(d0, d1, cplus, cminus, f, sign_tol, A, H):
+    """The 2-D closed form at one vertex: writes the controls ``A`` and the Hessian ``H``, returns (value,
+    constrained)."""
+    a, c = 1.0 + d0, 1.0 + d1
+    best = -np.inf
+    bb = 0.0
+    sg = 0
+    for s in (1, -1):
+        b = cplus if s > 0 else cminus
+        mu = -0.5 * (a + c) + np.sqrt((0.5 * (a - c)) ** 2 + b * b + f)
+        t = a + c + 2.0 * mu
+        if s * (-b) >= -sign_tol * t and mu > best:
+            best, bb, sg = mu, b, s
+    constrained = sg == 0
+    if constrained:
+        bb = 0.0
+        best = -0.5 * (a + c) + np.sqrt((0.5 * (a - c)) ** 2 + f)
+    t = a + c + 2.0 * best
+    a12 = -bb / t
+    if sg * a12 < 0:
+        a12 = 0.0
+    A[0, 0] = (c + best) / t
+    A[1, 1] = (a + best) / t
+    A[0, 1] = A[1, 0] = a12
+    H[0, 0], H[1, 1] = a, c
+    H[0, 1] = H[1, 0] = bb
+    return best, constrained
+
+
 @njit(cache=True, parallel=True)
 def optimal_controls_2d(diag, cp, cm, f, sign_tol):
     """2-D exact discrete maximum (closed forms), same output as the NumPy reference.
@@ -381,30 +411,8 @@ def optimal_controls_2d(diag, cp, cm, f, sign_tol):
     hess = np.zeros((n, 2, 2))
     constrained = np.zeros(n, dtype=np.bool_)
     for i in prange(n):
-        a, c = 1.0 + diag[i, 0], 1.0 + diag[i, 1]
-        best = -np.inf
-        bb = 0.0
-        sg = 0
-        for s in (1, -1):
-            b = cp[i, 0] if s > 0 else cm[i, 0]
-            mu = -0.5 * (a + c) + np.sqrt((0.5 * (a - c)) ** 2 + b * b + f[i])
-            t = a + c + 2.0 * mu
-            if s * (-b) >= -sign_tol * t and mu > best:
-                best, bb, sg = mu, b, s
-        if sg == 0:
-            bb = 0.0
-            best = -0.5 * (a + c) + np.sqrt((0.5 * (a - c)) ** 2 + f[i])
-            constrained[i] = True
-        t = a + c + 2.0 * best
-        a12 = -bb / t
-        if sg * a12 < 0:
-            a12 = 0.0
-        controls[i, 0, 0] = (c + best) / t
-        controls[i, 1, 1] = (a + best) / t
-        controls[i, 0, 1] = controls[i, 1, 0] = a12
-        hess[i, 0, 0], hess[i, 1, 1] = a, c
-        hess[i, 0, 1] = hess[i, 1, 0] = bb
-        value[i] = best
+        value[i], constrained[i] = _vertex_2d(diag[i, 0], diag[i, 1], cp[i, 0], cm[i, 0], f[i], sign_tol,
+                                              controls[i], hess[i])
     return value, controls, hess, constrained
 
 

@@ -12,14 +12,19 @@ and counts its work in ``backend.stats``.  Two backends ship:
   V-cycle on the vertex grid (multilinear prolongation, Galerkin coarse
   operators :math:`P^T A P`, one forward Gauss-Seidel sweep before and one
   backward sweep after the coarse correction, sparse LU on the coarsest grid).
-  The hierarchy is built with PyAMG; the cycle runs compiled
-  (:mod:`mkgrid._vcycle`, the same arithmetic in one numba call: 3.3x faster
-  per cycle at 65², 1.5x at 1025² and 81³) where numba is installed, in PyAMG
-  otherwise.  Each level halves the axes whose cell
-  count is even (and stays at least ``coarsest``) and whose cells are not
-  already twice as wide as the narrowest: semi-coarsening, so that unequal
-  counts and flat cells coarsen towards square cells first.  Without any
-  such axis it falls back to PyAMG's classical AMG hierarchy.
+  Where numba is installed and the matrix is a stencil of the grid (every
+  matrix of :mod:`mkgrid.stencils`), all of it runs compiled and on all cores
+  (:class:`mkgrid._vcycle.StencilHierarchy`: compiled Galerkin products, a
+  multicolour Gauss-Seidel cycle, SciPy's BiCGSTAB algorithm in one call;
+  against PyAMG-built hierarchies and SciPy's BiCGSTAB around the compiled
+  lexicographic cycle: 4-6x less set-up time and 1.6-3.2x faster solves to
+  rtol 1e-8 from 1025^2 and 81^3 up, ``benchmarks/vcycle.py``); otherwise the
+  compiled CSR cycle on SciPy's products (:class:`mkgrid._vcycle.CompiledVCycle`,
+  PyAMG's arithmetic), or without numba PyAMG's cycle.  Each level halves the
+  axes whose cell count is even (and stays at least ``coarsest``) and whose
+  cells are not already twice as wide as the narrowest: semi-coarsening, so
+  that unequal counts and flat cells coarsen towards square cells first.
+  Without any such axis it falls back to PyAMG's classical AMG hierarchy.
 
 All matrices here are M-matrices (monotone stencils plus a non-negative
 diagonal shift), for which both converge robustly.
@@ -206,9 +211,12 @@ class MultigridSolver:
        BiCGSTAB: PyAMG's cycle, compiled;
     3. PyAMG's cycle (:meth:`_hierarchy`), with SciPy's BiCGSTAB.
 
-    Why the multicolour default: its colour classes are independent, so its sweeps split over threads, and as a
-    smoother it is stronger: 5 BiCGSTAB iterations to 1e-8 on the Newton matrices of ``benchmarks/vcycle.py``
-    where the lexicographic cycle needs 6 to 8.
+    Why the multicolour default: its colour classes are independent, so its sweeps split over threads (1.9x
+    faster cycles on two cores at 1025^2 and 81^3), and as a smoother it is stronger at tight tolerances: 5
+    BiCGSTAB iterations to 1e-8 on the Newton matrices of ``benchmarks/vcycle.py`` where the lexicographic cycle
+    needs 6 to 8 (at the loose tolerances of inexact Newton steps both need about as many).  On one thread a
+    multicolour cycle costs as much as a lexicographic one in 2-D and 1.4x as much in 3-D (its rows are visited
+    at stride two, and the lexicographic pre-smoothing from zero skips the upper couplings).
     """
 
     cells: object
@@ -336,7 +344,10 @@ class MultigridSolver:
         return solve
 
     def _rebuild(self, A):
-        """A fresh V-cycle for ``A``; which one is the class docstring's list, the first that applies."""
+        """A fresh V-cycle for ``A``; which one is the class docstring's list, the first that applies.
+
+        A stencil hierarchy reuses the memory of the one it replaces (first touching fresh memory costs page faults
+        of the order of a cycle on the finest grid here)."""
         old, self._stencil, self._preconditioner = self._stencil, None, None
         cells, sequence = self._grid()
         if sequence and _compiled_vcycle_available() and self.smoother != "pyamg":
