@@ -15,3 +15,12 @@ def result2():
 def result3():
     """Example 4 on 5 x 5 x 5 cells."""
     return mkgrid.solve(4, n=5)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _compiled_kernels():
+    """Load the compiled kernels (on a fresh clone: compile them, minutes) once before any test, as a solve's
+    start-up does: a test that interrupts a solve with a signal then meets the solve, not numba's compiler."""
+    from mkgrid.solvers.driver import _startup
+
+    _startup()
