@@ -412,7 +412,7 @@ def test_reused_factorisation_gives_the_newton_step():
     assert carry.setup_time > 0
     for rtol in (1e-3, 1e-8):
         reused, fresh = DirectSolver(), DirectSolver()
-        c = _Carry(solve=carry.solve, setup_time=float("inf"))  # no time limit: the iteration itself is tested
+        c = _Carry(solve=carry.solve)
         dv, dk, _ = _null_space_step(prob, st1, opts, reused, rhs1, rtol, c)
         dv_ref, dk_ref, _ = _null_space_step(prob, st1, opts, fresh, rhs1, rtol, _Carry())
         assert reused.stats.setups == 0 and fresh.stats.setups == 1
@@ -420,10 +420,16 @@ def test_reused_factorisation_gives_the_newton_step():
         scale = np.max(np.abs(dv_ref - dv_ref.mean()))
         assert np.max(np.abs((dv - dv.mean()) - (dv_ref - dv_ref.mean()))) < 30 * rtol * scale
         assert abs(dk - dk_ref) < 30 * rtol * (abs(dk_ref) + scale)
-    # where refining would cost more than a factorisation, or a factorisation of an unrelated matrix does not
-    # contract, the step factors its own
+    # where the iterations needed at the observed rate pass the limit (one iteration allowed here), or a
+    # factorisation of an unrelated matrix does not contract, the step factors its own
+    from mkgrid.solvers import newton
+
     backend = DirectSolver()
-    _null_space_step(prob, st1, opts, backend, rhs1, 1e-8, _Carry(solve=carry.solve, setup_time=0.0))
+    limit, newton.REUSE_ITERATIONS = newton.REUSE_ITERATIONS, 1
+    try:
+        _null_space_step(prob, st1, opts, backend, rhs1, 1e-8, _Carry(solve=carry.solve))
+    finally:
+        newton.REUSE_ITERATIONS = limit
     assert backend.stats.setups == 1
     other = Problem(g, dens, average=True).matrix(st0, drift=False, pin=True)
     unrelated = _Carry(solve=DirectSolver().setup(2.0 * other + 0.5 * other.T), setup_time=float("inf"))

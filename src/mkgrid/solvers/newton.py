@@ -134,8 +134,8 @@ NULL_SPACE_SHIFT = 1e-3
 #: a factorisation from an earlier Newton step on the same grid is reused as the preconditioner of at most this
 #: many Richardson iterations (each one product with the new matrix and one solve with the old factors) ...
 REUSE_ITERATIONS = 8
-#: ... while each reduces the residual by at least this factor, and while the iterations still needed at the
-#: observed rate are predicted to cost less than the factorisation did; else the new matrix is factored
+#: ... while each reduces the residual by at least this factor and the iterations still needed at the observed
+#: rate stay within that limit; else the new matrix is factored
 REUSE_CONTRACTION = 0.5
 
 
@@ -148,12 +148,12 @@ class _Carry:
     setup_time: float = 0.0
 
 
-def _refine(K, solve, B: np.ndarray, rtol: float, budget: float = float("inf")):
+def _refine(K, solve, B: np.ndarray, rtol: float):
     """Richardson iteration on ``K X = B`` preconditioned by an earlier factorisation ``solve``; ``None``
     where it does not reach ``rtol`` (relative, per column) within :data:`REUSE_ITERATIONS` iterations each
-    contracting by :data:`REUSE_CONTRACTION`, or where the iterations still needed would take longer than
-    ``budget`` seconds (what a new factorisation costs)."""
-    t0 = time.perf_counter()
+    contracting by :data:`REUSE_CONTRACTION`, or where the iterations still needed at the observed rate
+    would pass that limit.  Decided by counts, never by the clock: the same input gives the same grid
+    whatever the machine's load (a time budget here made two identical solves differ by 4e-8)."""
     norm_b = np.sqrt(np.sum(B * B, axis=0))
     norm_b[norm_b == 0] = 1.0
     X = solve(B)
@@ -167,7 +167,7 @@ def _refine(K, solve, B: np.ndarray, rtol: float, budget: float = float("inf")):
         if not rate <= REUSE_CONTRACTION:
             return None
         needed = math.ceil(math.log(rtol / rel) / math.log(rate))
-        if needed * (time.perf_counter() - t0) / (k + 1) > budget:
+        if k + 1 + needed > REUSE_ITERATIONS:
             return None
         previous = rel
         X += solve(R)
@@ -207,7 +207,7 @@ def _null_space_step(problem: Problem, st: State, opts, backend, rhs, rtol, carr
         B = np.empty((rhs.size, 2))
         B[:, 0], B[:, 1] = rhs, 1.0
         t = time.perf_counter()
-        Y = _refine(K, carry.solve, B, rtol, carry.setup_time) if carry.solve is not None else None
+        Y = _refine(K, carry.solve, B, rtol) if carry.solve is not None else None
         problem.timer.solve += time.perf_counter() - t
         if Y is None:
             t = time.perf_counter()
