@@ -20,7 +20,7 @@ def result3():
 @pytest.fixture(scope="session", autouse=True)
 def _compiled_kernels():
     """Load the compiled kernels (on a fresh clone: compile them, minutes) once before any test, as a solve's
-    start-up does: a test that interrupts a solve with a signal then meets the solve, not numba's compiler."""
+    start-up does, so that the first test to solve does not carry the compiler's minutes."""
     from mkgrid.solvers.driver import _startup
 
     _startup()
