@@ -152,7 +152,7 @@ def run_poisson(n: int, dim: int, timeout: float) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def render_extra(extra: dict, by: dict | None = None) -> list:
+def render_extra(extra: dict, by: dict | None = None, total: float | None = None) -> list:
     f, m = extra["follow"], extra["map"]
     return [
         "", "## Following a moving density (issue 7), `benchmarks/follow.py`", "",
@@ -169,7 +169,7 @@ def render_extra(extra: dict, by: dict | None = None) -> list:
         "", "## The map as an object (issue 8)", "",
         f"`result.map` and `result.inverse_map` of Example 1 at {m['n']}² on {m['points']:,} random points: "
         f"{m['map_s']:.3f} s and {m['inverse_s']:.3f} s; max |inverse(map(x)) − x| = {m['max_round_trip']:.1e}.",
-    ] + render_poisson(extra, by) + ([] if "vcycle" not in extra else [
+    ] + render_poisson(extra, by, total) + ([] if "vcycle" not in extra else [
         "", "## The compiled V-cycle against PyAMG's, `benchmarks/vcycle.py`", "",
         "Both built from the same PyAMG hierarchy, on the first Newton matrix of each case, side by side in one "
         "process.", "", "```", extra["vcycle"].rstrip(), "```"])
@@ -180,7 +180,7 @@ POISSON_TARGETS = [("Example 1, 1024²", 1, 1024, 0.5), ("Example 4, 80³", 4, 8
                    ("Example 4, 128³", 4, 128, 0.5), ("Example 6, 80³", 6, 80, 1.0)]
 
 
-def render_poisson(extra: dict, by: dict | None = None) -> list:
+def render_poisson(extra: dict, by: dict | None = None, total: float | None = None) -> list:
     """Issue 11's table: whole solves in units of one PyAMG Poisson solve, and our own linear-solve floor."""
     if "poisson" not in extra:
         return []
@@ -216,11 +216,9 @@ def render_poisson(extra: dict, by: dict | None = None) -> list:
             out.append(f"| {label} | {r['wall_time_s']:.3f} | {p['pyamg']['seconds']:.3f} | {ratio:.2f} | "
                        f"≤ {limit} | {p['floor']['seconds']:.3f} | {r['wall_time_s'] / p['floor']['seconds']:.1f} "
                        f"| {'yes' if ratio <= limit else 'no'} |")
-        runs = [by[k, n, "newton"]["wall_time_s"] for k in range(1, 7) for n in (10, 20, 40, 80)
-                if (k, n, "newton") in by]
-        if len(runs) == 24:
-            out += ["", f"All 24 thesis runs (Tables 4.1–4.6, default method): {sum(runs):.1f} s together "
-                        f"(issue 11: ≤ 10 s; {'met' if sum(runs) <= 10 else 'not met'})."]
+        if total is not None:
+            out += ["", f"All 24 thesis runs (Tables 4.1–4.6, default method): {total:.1f} s together "
+                        f"(issue 11: ≤ 10 s; {'met' if total <= 10 else 'not met'})."]
     return out
 
 
@@ -260,8 +258,8 @@ def render(rows, command, header) -> str:
         if m == "thesis" and (k, n, "newton") in by:
             a, b = r["wall_time_s"], by[(k, n, "newton")]["wall_time_s"]
             lines.append(f"| {k} | {n} | {a:.3f} | {b:.3f} | {a / b:.1f} |")
-    total = sum(r["report"]["wall_time_s"] for r in rows
-                if r["method"] == "newton" and r["thesis"] is not None)
+    thesis_runs = [r["report"]["wall_time_s"] for r in rows if r["method"] == "newton" and r["thesis"] is not None]
+    total = sum(thesis_runs)
     lines += ["", f"All thesis-table runs done with the default method (N = 80³ only with `--full`): "
               f"{total:.1f} s together.", ""]
     lines += targets(by, total)
@@ -277,7 +275,7 @@ def render(rows, command, header) -> str:
             lines.append(f"| {k} | {n} | {e:.6e} | {e_ref:.6e} | {abs(e - e_ref) / e_ref:.1e} | "
                          f"{'yes' if same else 'no'} |")
     if header.get("extra"):
-        lines += render_extra(header["extra"], by)
+        lines += render_extra(header["extra"], by, total if len(thesis_runs) == 24 else None)
     lines += ["", "![time against vertices](benchmarks/scaling.png)", ""]
     for k, dim in ((1, 2), (4, 3)):
         pts = sorted(((n + 1) ** dim, r["wall_time_s"]) for (e, n, m), r in by.items() if e == k and m == "newton")

@@ -409,7 +409,7 @@ def test_reused_factorisation_gives_the_newton_step():
     assert backend.stats.setups == 1
     st1 = prob.evaluate(v)
     rhs1 = -(st1.value - st1.value.mean()).ravel()
-    assert carry.setup_time > 0
+    assert carry.solve is not None  # the factorisation is handed on
     for rtol in (1e-3, 1e-8):
         reused, fresh = DirectSolver(), DirectSolver()
         c = _Carry(solve=carry.solve)
@@ -432,7 +432,7 @@ def test_reused_factorisation_gives_the_newton_step():
         newton.REUSE_ITERATIONS = limit
     assert backend.stats.setups == 1
     other = Problem(g, dens, average=True).matrix(st0, drift=False, pin=True)
-    unrelated = _Carry(solve=DirectSolver().setup(2.0 * other + 0.5 * other.T), setup_time=float("inf"))
+    unrelated = _Carry(solve=DirectSolver().setup(2.0 * other + 0.5 * other.T))
     backend = DirectSolver()
     _null_space_step(prob, st1, opts, backend, rhs1, 1e-10, unrelated)
     assert backend.stats.setups == 1

@@ -141,11 +141,9 @@ REUSE_CONTRACTION = 0.5
 
 @dataclass
 class _Carry:
-    """What one Newton step hands the next on the same grid: the last factorisation (direct backend) and the
-    seconds it took."""
+    """What one Newton step hands the next on the same grid: the last factorisation (direct backend)."""
 
     solve: object = None
-    setup_time: float = 0.0
 
 
 def _refine(K, solve, B: np.ndarray, rtol: float):
@@ -212,8 +210,7 @@ def _null_space_step(problem: Problem, st: State, opts, backend, rhs, rtol, carr
         if Y is None:
             t = time.perf_counter()
             carry.solve = backend.setup(K)
-            carry.setup_time = time.perf_counter() - t
-            problem.timer.setup += carry.setup_time
+            problem.timer.setup += time.perf_counter() - t
             t = time.perf_counter()
             Y = carry.solve(B)
             problem.timer.solve += time.perf_counter() - t

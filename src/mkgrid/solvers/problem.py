@@ -195,16 +195,17 @@ class Problem:
         would break the stencil's monotonicity.  :meth:`newton_matrices` gives the exact derivative beside it.
         """
         t = time.perf_counter()
-        c, controls = None, state.field.controls
-        if drift:
-            c, C = self._linearisation(state)
-            controls = self._monotone_sum(controls, C)
-        # one compiled pass into the CSR values where numba is installed (the index arrays shared with the
-        # pattern, read-only), else operator_coefficients + StencilPattern.assemble: the same matrix
-        K = self.pattern.operator(controls, self.grid.spacing, c, scheme="hybrid", shift=shift,
-                                  pin=self.pin if pin else None)
+        c, C = self._linearisation(state) if drift else (None, None)
+        K = self._monotone_matrix(state, c, C, shift, pin)
         self.timer.assembly += time.perf_counter() - t
         return K
+
+    def _monotone_matrix(self, state: State, c, C, shift: float, pin: bool):
+        """The M-matrix of :meth:`matrix` from the drift ``c`` and correction ``C`` of :meth:`_linearisation`."""
+        # one compiled pass into the CSR values where numba is installed (the index arrays shared with the
+        # pattern, read-only), else operator_coefficients + StencilPattern.assemble: the same matrix
+        return self.pattern.operator(self._monotone_sum(state.field.controls, C), self.grid.spacing, c,
+                                     scheme="hybrid", shift=shift, pin=self.pin if pin else None)
 
     def newton_matrices(self, state: State, *, shift: float = 0.0, pin: bool = False):
         r"""The exact derivative of the residual, and the monotone matrix to precondition it with.
@@ -221,14 +222,14 @@ class Problem:
         t = time.perf_counter()
         c, C = self._linearisation(state)
         controls = state.field.controls
-        h, row = self.grid.spacing, self.pin if pin else None
-        M = self.pattern.operator(self._monotone_sum(controls, C), h, c, scheme="hybrid", shift=shift, pin=row)
+        M = self._monotone_matrix(state, c, C, shift, pin)
         full = controls
         if C is not None and C[0].size:
             d = self.grid.dim
             full = controls.copy()
             full.reshape(-1, d, d)[C[0]] += C[1]
-        K = self.pattern.operator(full, h, c, scheme="central", shift=shift, pin=row)
+        K = self.pattern.operator(full, self.grid.spacing, c, scheme="central", shift=shift,
+                                  pin=self.pin if pin else None)
         self.timer.assembly += time.perf_counter() - t
         return K, (None if np.array_equal(K.data, M.data) else M)
 
