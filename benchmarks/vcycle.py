@@ -1,4 +1,4 @@
-"""The linear solver of the multigrid backend, old against new, side by side in one process.
+"""The multigrid linear solver, old against new, side by side in one process.
 
 For the first Newton matrix (identity map, ``drift=True``, the multigrid shift 1e-3) of Example 1 at 257^2 and
 1025^2 vertices and of Example 4 at 41^3, 81^3 (and 129^3 with ``--full``):

@@ -112,8 +112,8 @@ def test_compiled_matrix_equals_numpy_reference(cells, scheme, with_drift):
         for shift, pin in ((0.0, None), (0.37, None), (0.0, g.size // 2), (1e-3, 0)):
             K = fast.operator(A, h, drift, scheme=scheme, shift=shift, pin=pin)
             _assert_same(K, _reference(ref, A, h, drift, scheme, shift, pin))
-    # the NumPy backend of operator() is that reference too
-    K = fast.operator(A, h, drift, scheme=scheme, shift=0.5, pin=1, backend="numpy")
+    # the NumPy kernels of operator() is that reference too
+    K = fast.operator(A, h, drift, scheme=scheme, shift=0.5, pin=1, kernels="numpy")
     _assert_same(K, _reference(ref, A, h, drift, scheme, 0.5, 1))
 
 
@@ -244,11 +244,11 @@ def test_problem_matrix_is_todays_matrix():
 def test_errors():
     g = Grid(3, 2)
     A = _controls(np.random.default_rng(0), g.shape, 2)
-    with pytest.raises(ValueError, match="backend"):
-        pattern(g).operator(A, g.spacing, backend="fortran")
-    for backend in ("numba", "numpy"):
+    with pytest.raises(ValueError, match="kernels"):
+        pattern(g).operator(A, g.spacing, kernels="fortran")
+    for kernels in ("numba", "numpy"):
         with pytest.raises(ValueError, match="scheme"):
-            pattern(g).operator(A, g.spacing, np.zeros(g.shape + (2,)), scheme="centred", backend=backend)
+            pattern(g).operator(A, g.spacing, np.zeros(g.shape + (2,)), scheme="centred", kernels=kernels)
     with pytest.raises(ValueError, match="pin"):
         pattern(g).operator(A, g.spacing, pin=g.size)
     with pytest.raises(ValueError):

@@ -71,8 +71,8 @@ def test_serial_controls_equal_the_numpy_reference(dim):
     cm[: n // 10] = cp[: n // 10]
     f = rng.uniform(0.2, 4.0, n)
     fast = _evaluate.controls(diag, cp, cm, f)
-    ref = optimal_controls(diag, cp, cm, f, backend="numpy")
-    compiled = optimal_controls(diag, cp, cm, f, backend="numba")
+    ref = optimal_controls(diag, cp, cm, f, kernels="numpy")
+    compiled = optimal_controls(diag, cp, cm, f, kernels="numba")
     assert ref.constrained.any()
     assert np.max(np.abs(fast.value - ref.value)) < 1e-13
     assert np.array_equal(fast.constrained, ref.constrained)

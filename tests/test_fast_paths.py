@@ -35,8 +35,8 @@ def _random_inputs(rng, n, d, spread):
 def test_compiled_controls_equal_numpy_reference(dim, spread):
     rng = np.random.default_rng(10 * dim + int(spread * 100))
     diag, cp, cm, f = _random_inputs(rng, 20000, dim, spread)
-    fast = optimal_controls(diag, cp, cm, f, backend="numba")
-    ref = optimal_controls(diag, cp, cm, f, backend="numpy")
+    fast = optimal_controls(diag, cp, cm, f, kernels="numba")
+    ref = optimal_controls(diag, cp, cm, f, kernels="numpy")
     assert np.max(np.abs(fast.value - ref.value)) < 1e-13
     assert np.array_equal(fast.constrained, ref.constrained)
     assert ref.constrained.any()  # the face search was exercised
@@ -57,8 +57,8 @@ def test_compiled_controls_on_a_grid_field():
     v = res.potential - g.quadratic()
     diag, cp, cm = second_differences(v, g.spacing[0])
     f = 1.0 / res.density(np.clip(res.vertices, 0, 1))
-    fast = optimal_controls(diag, cp, cm, f, backend="numba")
-    ref = optimal_controls(diag, cp, cm, f, backend="numpy")
+    fast = optimal_controls(diag, cp, cm, f, kernels="numba")
+    ref = optimal_controls(diag, cp, cm, f, kernels="numpy")
     assert np.max(np.abs(fast.value - ref.value)) < 1e-13
     assert np.max(np.abs(fast.source - ref.source)) < 1e-12
 

@@ -404,9 +404,9 @@ def test_reused_factorisation_gives_the_newton_step():
     x = g.points
     st0 = prob.evaluate(v + 2e-4 * np.cos(np.pi * x[..., 0]) * np.cos(2 * np.pi * x[..., 1]))
     rhs0 = -(st0.value - st0.value.mean()).ravel()
-    backend = DirectSolver()
-    _, _, carry = _null_space_step(prob, st0, opts, backend, rhs0, 1e-10, _Carry())
-    assert backend.stats.setups == 1
+    solver = DirectSolver()
+    _, _, carry = _null_space_step(prob, st0, opts, solver, rhs0, 1e-10, _Carry())
+    assert solver.stats.setups == 1
     st1 = prob.evaluate(v)
     rhs1 = -(st1.value - st1.value.mean()).ravel()
     assert carry.solve is not None  # the factorisation is handed on
@@ -424,18 +424,18 @@ def test_reused_factorisation_gives_the_newton_step():
     # factorisation of an unrelated matrix does not contract, the step factors its own
     from mkgrid.solvers import newton
 
-    backend = DirectSolver()
+    solver = DirectSolver()
     limit, newton.REUSE_ITERATIONS = newton.REUSE_ITERATIONS, 1
     try:
-        _null_space_step(prob, st1, opts, backend, rhs1, 1e-8, _Carry(solve=carry.solve))
+        _null_space_step(prob, st1, opts, solver, rhs1, 1e-8, _Carry(solve=carry.solve))
     finally:
         newton.REUSE_ITERATIONS = limit
-    assert backend.stats.setups == 1
+    assert solver.stats.setups == 1
     other = Problem(g, dens, average=True).matrix(st0, drift=False, pin=True)
     unrelated = _Carry(solve=DirectSolver().setup(2.0 * other + 0.5 * other.T))
-    backend = DirectSolver()
-    _null_space_step(prob, st1, opts, backend, rhs1, 1e-10, unrelated)
-    assert backend.stats.setups == 1
+    solver = DirectSolver()
+    _null_space_step(prob, st1, opts, solver, rhs1, 1e-10, unrelated)
+    assert solver.stats.setups == 1
 
 
 @pytest.mark.parametrize("number", [1, 2, 3])

@@ -30,7 +30,7 @@ def _isotropic(cells, box):
 
 
 def _newton(number, n, box=None):
-    """A Newton matrix as the multigrid backend gets it (drift, shift 1e-3) at a perturbed identity map."""
+    """A Newton matrix as the multigrid solver gets it (drift, shift 1e-3) at a perturbed identity map."""
     if box is None:
         ex = example(number)
         g = Grid(n, ex.dim)

@@ -286,7 +286,7 @@ class ControlField:
 
 
 def optimal_controls(diag, cross_plus, cross_minus, f, *, sign_tol: float = 1e-12,
-                     backend: str = "auto") -> ControlField:
+                     kernels: str = "auto") -> ControlField:
     r"""Exact discrete maximum of (3.14)/(3.32) over controls and stencils.
 
     The differences are those of the physical grid (on unequal cells, each
@@ -307,7 +307,7 @@ def optimal_controls(diag, cross_plus, cross_minus, f, *, sign_tol: float = 1e-1
         Slack of the sign test: an optimum with :math:`\sigma\alpha_{kl}`
         above ``-sign_tol`` counts as admissible and the offending entry is
         set to zero, so the stencil used always matches the control.
-    backend : {"auto", "numpy", "numba"}
+    kernels : {"auto", "numpy", "numba"}
         ``"numba"`` runs the compiled per-vertex kernels of
         :mod:`mkgrid._kernels` (same maximum; tested against this NumPy
         reference); ``"auto"`` uses them when numba is installed.
@@ -316,9 +316,9 @@ def optimal_controls(diag, cross_plus, cross_minus, f, *, sign_tol: float = 1e-1
     -------
     ControlField
     """
-    if backend not in ("auto", "numpy", "numba"):
-        raise ValueError(f"backend must be 'auto', 'numpy' or 'numba', got {backend!r}")
-    if backend == "numba" or (backend == "auto" and available("numba")):
+    if kernels not in ("auto", "numpy", "numba"):
+        raise ValueError(f"kernels must be 'auto', 'numpy' or 'numba', got {kernels!r}")
+    if kernels == "numba" or (kernels == "auto" and available("numba")):
         return _optimal_controls_numba(diag, cross_plus, cross_minus, f, sign_tol)
 
     f = np.asarray(f, dtype=float)

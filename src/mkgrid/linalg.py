@@ -1,11 +1,11 @@
-r"""Linear-solver backends behind one small protocol.
+r"""Linear solvers behind one small protocol.
 
-A backend turns a sparse matrix into a solve function::
+A linear solver turns a sparse matrix into a solve function::
 
-    solve = backend.setup(matrix)
+    solve = solver.setup(matrix)
     x = solve(rhs, x0=None, rtol=1e-10)
 
-and counts its work in ``backend.stats``.  Two backends ship:
+and counts its work in ``solver.stats``.  Two ship:
 
 * :class:`DirectSolver` -- sparse LU (SuperLU), the reference;
 * :class:`MultigridSolver` -- BiCGSTAB preconditioned by one geometric

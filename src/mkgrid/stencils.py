@@ -365,22 +365,22 @@ class StencilPattern:
         return sp.csr_matrix((data, self.indices, self.indptr), shape=(n, n))
 
     def operator(self, controls: np.ndarray, h, drift: np.ndarray | None = None, scheme: str = "upwind",
-                 shift: float = 0.0, pin: int | None = None, backend: str = "auto") -> sp.csr_matrix:
+                 shift: float = 0.0, pin: int | None = None, kernels: str = "auto") -> sp.csr_matrix:
         r"""Assembled :math:`L_A` (+ the drift term) + ``shift`` I, the diagonal of row ``pin`` doubled.
 
         Parameters as :func:`operator_coefficients` (``controls`` shaped
         ``grid.shape + (d, d)`` or ``(n, d, d)``, ``drift`` likewise); ``pin``
-        is a flat row index or ``None``.  ``backend="numba"`` (or ``"auto"``
+        is a flat row index or ``None``.  ``kernels="numba"`` (or ``"auto"``
         with numba installed) writes the CSR values in one compiled, parallel
         pass, with the same rounding as the ``"numpy"`` reference
         (:func:`operator_coefficients` + :meth:`assemble`, then the shift and
         the pin), tested to agree.  The compiled matrix shares ``indptr`` and
         ``indices`` with the pattern (read-only; no copy).
         """
-        if backend not in ("auto", "numpy", "numba"):
-            raise ValueError(f"backend must be 'auto', 'numpy' or 'numba', got {backend!r}")
+        if kernels not in ("auto", "numpy", "numba"):
+            raise ValueError(f"kernels must be 'auto', 'numpy' or 'numba', got {kernels!r}")
         n, d = self.grid.size, self.grid.dim
-        if backend == "numpy" or (backend == "auto" and not available("numba")):
+        if kernels == "numpy" or (kernels == "auto" and not available("numba")):
             K = self.assemble(operator_coefficients(controls, h, drift, scheme))
             if shift:
                 K.data[self.diagonal] += shift
@@ -405,21 +405,21 @@ class StencilPattern:
 
 
 @lru_cache(maxsize=8)
-def pattern(grid: Grid, backend: str = "auto") -> StencilPattern:
+def pattern(grid: Grid, kernels: str = "auto") -> StencilPattern:
     """The (cached) :class:`StencilPattern` of ``grid``.
 
-    ``backend="numba"`` (or ``"auto"`` with numba installed) builds it in two
+    ``kernels="numba"`` (or ``"auto"`` with numba installed) builds it in two
     compiled, parallel passes (int32 indices wherever they fit); ``"numpy"``
     is the vectorised reference (int64), tested to agree.
     """
-    if backend not in ("auto", "numpy", "numba"):
-        raise ValueError(f"backend must be 'auto', 'numpy' or 'numba', got {backend!r}")
-    return _build(grid, backend)
+    if kernels not in ("auto", "numpy", "numba"):
+        raise ValueError(f"kernels must be 'auto', 'numpy' or 'numba', got {kernels!r}")
+    return _build(grid, kernels)
 
 
-def _build(grid, backend: str) -> StencilPattern:
+def _build(grid, kernels: str) -> StencilPattern:
     """Uncached :func:`pattern`; ``grid`` needs only ``cells``, ``dim`` and ``size``."""
-    if backend == "numba" or (backend == "auto" and available("numba")):
+    if kernels == "numba" or (kernels == "auto" and available("numba")):
         require("numba")
         from ._assembly import structure
 

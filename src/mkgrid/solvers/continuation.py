@@ -59,7 +59,7 @@ class BlendedDensity:
         self.base.check_values(self.base(points), points, where)
 
 
-def continuation(grid, density, opts, backend, timer, *, start_step: float = 0.25) -> tuple[Outcome, list]:
+def continuation(grid, density, opts, solver, timer, *, start_step: float = 0.25) -> tuple[Outcome, list]:
     """Follow :math:`\\rho_t` from :math:`t = 0` to 1 on ``grid`` (module notes).
 
     Returns
@@ -79,7 +79,7 @@ def continuation(grid, density, opts, backend, timer, *, start_step: float = 0.2
         guess = v if v_prev is None else v + (v - v_prev) * (t_next - t) / (t - t_prev)
         step_opts = opts if t_next == 1.0 else loose
         problem = Problem(grid, BlendedDensity(density, t_next), timer, average=opts.average_density)
-        out = policy_iteration(problem, step_opts, guess, backend)
+        out = policy_iteration(problem, step_opts, guess, solver)
         fevals += out.fevals
         iterations += out.iterations
         log.info("continuation cells %s t=%.4g: %s after %d iterations", grid.cells, t_next, out.status, out.iterations)

@@ -33,25 +33,25 @@ __all__ = ["solve"]
 log = logging.getLogger(__name__)
 
 
-def _solve_level(grid: Grid, density: Density, opts, v0: np.ndarray, timer: Timer, backend=None):
+def _solve_level(grid: Grid, density: Density, opts, v0: np.ndarray, timer: Timer, solver=None):
     """Newton from ``v0`` on one grid; where it fails, continuation in the density from the identity.
 
-    ``backend`` (a linear solver for ``grid``) is reused when given: its
+    ``solver`` (a linear solver for ``grid``) is reused when given: its
     multigrid hierarchy survives from one call to the next.
     """
     problem = Problem(grid, density, timer, average=opts.average_density)
-    backend = backend if backend is not None else linear_solver(opts.linear_solver, grid)
-    out = policy_iteration(problem, opts, v0, backend)
+    solver = solver if solver is not None else linear_solver(opts.linear_solver, grid)
+    out = policy_iteration(problem, opts, v0, solver)
     if out.converged or out.status is Status.MAX_ITERATIONS or not opts.continuation:
-        return out, backend
+        return out, solver
     log.info("cells %s: %s from the initial guess (%s); continuing in the density", grid.cells, out.status,
              out.message)
     first = f"{out.status} from the initial guess"
-    cont, path = continuation(grid, density, opts, backend, timer)
+    cont, path = continuation(grid, density, opts, solver, timer)
     cont.continuation_steps = len(path)
     cont.message = f"{cont.message}; Newton alone: {first}"
     cont.history = out.history + cont.history
-    return cont, backend
+    return cont, solver
 
 
 #: under ``linear_solver="auto"``, 2-D grids of at most this many vertices are solved with sparse LU (its
@@ -107,7 +107,7 @@ def _nested_solve(grid: Grid, density: Density, opts, timer: Timer, coarse_histo
 
     Returns
     -------
-    outcome, backend, levels : the finest level's outcome and linear solver, and
+    outcome, solver, levels : the finest level's outcome and linear solver, and
     ``(grid, outcome)`` for every level, coarsest first.
     """
     grids = _levels(grid) if v0 is None and opts.nested else [grid]
@@ -116,13 +116,13 @@ def _nested_solve(grid: Grid, density: Density, opts, timer: Timer, coarse_histo
     for i, g in enumerate(grids):
         below = len(grids) - 1 - i
         tol = opts.tol if below == 0 else max(opts.tol, _estimate_tol(g) if below == 1 else opts.coarse_tol)
-        out, backend = _solve_level(g, density, replace(opts, tol=tol), v, timer)
+        out, solver = _solve_level(g, density, replace(opts, tol=tol), v, timer)
         levels.append((g, out))
         if below:
             coarse_history.extend(out.history)
             halved = tuple(k for k, (c, f) in enumerate(zip(g.cells, grids[i + 1].cells)) if f != c)
             v = refine_cubic(out.state.v, axes=halved) if out.converged else np.zeros(grids[i + 1].shape)
-    return out, backend, levels
+    return out, solver, levels
 
 
 def _run(grid: Grid, density: Density, method: str, opts, timer: Timer, coarse_history: list,
@@ -130,8 +130,8 @@ def _run(grid: Grid, density: Density, method: str, opts, timer: Timer, coarse_h
     if method == "thesis":
         # Algorithm 1 keeps the thesis's point value of the density
         problem = Problem(grid, density, timer, average=False)
-        backend = make_linear_solver(opts.linear_solver, grid)
-        return thesis_algorithm(problem, opts, np.zeros(grid.shape) if v0 is None else v0, backend), backend, []
+        solver = make_linear_solver(opts.linear_solver, grid)
+        return thesis_algorithm(problem, opts, np.zeros(grid.shape) if v0 is None else v0, solver), solver, []
     return _nested_solve(grid, density, opts, timer, coarse_history, v0)
 
 
@@ -256,12 +256,12 @@ def solve(density=1, *, n=80, dim: int | None = None, box=None, method: str = "n
     coarse_history: list = []
     t0 = time.perf_counter()
     with _threads(grid):
-        out, backend, levels = _run(grid, unit, method, opts, timer, coarse_history, v0=v0)
+        out, solver, levels = _run(grid, unit, method, opts, timer, coarse_history, v0=v0)
         # an estimate of the discretisation error only means something for a solved discrete system
         estimate = _estimate(grid, unit, opts, timer, levels, out.state.vertices) if out.converged else None
     wall = time.perf_counter() - t0
     timings = {"normalisation": t_norm, "startup": t_start, "wall_time": wall}
-    return _result(grid, method, opts, unit, out, backend, coarse_history, estimate, timer, timings,
+    return _result(grid, method, opts, unit, out, solver, coarse_history, estimate, timer, timings,
                    continuation_steps=sum(o.continuation_steps for _, o in levels), stacklevel=3)
 
 
@@ -325,7 +325,7 @@ def _warm_up_kernels() -> None:
         module.warm_up()
 
 
-def _result(grid: Grid, method: str, opts, unit: Density, out, backend, coarse_history: list, estimate, timer: Timer,
+def _result(grid: Grid, method: str, opts, unit: Density, out, solver, coarse_history: list, estimate, timer: Timer,
             timings: dict, *, continuation_steps: int, stacklevel: int = 2) -> GridResult:
     """The result object of a finished solve: diagnostics, the final status, timings and the warnings."""
     st = out.state
@@ -346,7 +346,7 @@ def _result(grid: Grid, method: str, opts, unit: Density, out, backend, coarse_h
         nonmonotone_points=int(monotone_violations(st.field.controls, h=grid.spacing).sum()),
         constrained_points=int(st.field.constrained.sum()),
         mass_scale=unit.scale, mass_error_estimate=unit.mass().relative_error_estimate,
-        timings=timings, linear_solver=backend.name, linear_iterations=backend.stats.iterations,
+        timings=timings, linear_solver=solver.name, linear_iterations=solver.stats.iterations,
         peak_memory_mib=_peak_memory_mib(), estimate=estimate, continuation_steps=continuation_steps,
         quality=quality,
     )

@@ -102,11 +102,11 @@ def follow(densities: Iterable, *, n=80, dim: int | None = None, box=None, metho
         return
     grid, opts = _setup(first, n, dim, box, method, options)
     t_start = _startup()
-    fine_backend = make_linear_solver(opts.linear_solver, grid)
+    fine_solver = make_linear_solver(opts.linear_solver, grid)
     cells = tuple(c // 2 for c in grid.cells)
     coarse = grid.with_cells(cells) if min(cells) >= 2 else None
     coarse_opts = replace(opts, tol=_estimate_tol(coarse)) if coarse is not None else None
-    coarse_backend = make_linear_solver(opts.linear_solver, coarse) if coarse is not None else None
+    coarse_solver = make_linear_solver(opts.linear_solver, coarse) if coarse is not None else None
     fine_previous: list[np.ndarray] = []
     coarse_previous: list[np.ndarray] = []
 
@@ -125,24 +125,24 @@ def follow(densities: Iterable, *, n=80, dim: int | None = None, box=None, metho
             timer = Timer()
             coarse_history: list = []
             t0 = time.perf_counter()
-            out, backend, levels, t_fine = None, fine_backend, [], 0.0
+            out, solver, levels, t_fine = None, fine_solver, [], 0.0
             for guess in _guess(fine_previous, extrapolate):
                 t1 = time.perf_counter()
-                out, _ = _solve_level(grid, unit, opts, guess, timer, backend=fine_backend)
+                out, _ = _solve_level(grid, unit, opts, guess, timer, solver=fine_solver)
                 t_fine += time.perf_counter() - t1
                 levels = [(grid, out)]
                 if out.converged:
                     break
             if out is None or not out.converged:
                 t1 = time.perf_counter()
-                out, backend, levels = _nested_solve(grid, unit, opts, timer, coarse_history)
+                out, solver, levels = _nested_solve(grid, unit, opts, timer, coarse_history)
                 t_fine += time.perf_counter() - t1
             estimate = None
             if out.converged and coarse is not None:
                 solved = {g.cells: o for g, o in levels if o.converged}
                 coarse_out = solved.get(cells)
                 for guess in ([] if coarse_out is not None else _guess(coarse_previous, extrapolate)):
-                    coarse_out, _ = _solve_level(coarse, unit, coarse_opts, guess, timer, backend=coarse_backend)
+                    coarse_out, _ = _solve_level(coarse, unit, coarse_opts, guess, timer, solver=coarse_solver)
                     if coarse_out.converged:
                         break
                 if coarse_out is None or not coarse_out.converged:
@@ -155,7 +155,7 @@ def follow(densities: Iterable, *, n=80, dim: int | None = None, box=None, metho
             wall = time.perf_counter() - t0
             timings = {"normalisation": t_norm, "startup": t_start if index == 0 else 0.0, "wall_time": wall,
                        "fine_iterations": t_fine}
-            result = _result(grid, method, opts, unit, out, backend, coarse_history, estimate, timer, timings,
+            result = _result(grid, method, opts, unit, out, solver, coarse_history, estimate, timer, timings,
                              continuation_steps=sum(o.continuation_steps for _, o in levels), stacklevel=3)
         if result.converged:
             fine_previous = (fine_previous + [out.state.v])[-2:]

@@ -32,7 +32,7 @@ NONMONOTONE_GROWTH = 1.5
 DIVERGENCE_GROWTH = 1e6
 
 
-def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, backend) -> Outcome:
+def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, solver) -> Outcome:
     r"""Newton / policy iteration on the singular Neumann system (methods ``newton``, ``policy``).
 
     Each step solves :math:`K\,\delta v - \delta\kappa\,\mathbf 1 = \kappa - \mu`
@@ -77,7 +77,7 @@ def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, back
             return outcome(Status.DIVERGED, f"the residual grew to {rec.residual:.2e} at iteration {it}")
         rtol = _forcing(res_max, opts.tol)
         try:
-            dv, dk, carry = _null_space_step(problem, st, opts, backend, -r.ravel(), rtol, carry)
+            dv, dk, carry = _null_space_step(problem, st, opts, solver, -r.ravel(), rtol, carry)
         except LinearSolverError as e:
             return outcome(Status.LINEAR_SOLVER_FAILED, f"iteration {it + 1}: {e}")
         if not (np.all(np.isfinite(dv)) and np.isfinite(dk)):
@@ -141,7 +141,7 @@ REUSE_CONTRACTION = 0.5
 
 @dataclass
 class _Carry:
-    """What one Newton step hands the next on the same grid: the last factorisation (direct backend)."""
+    """What one Newton step hands the next on the same grid: the last factorisation (direct solver)."""
 
     solve: object = None
 
@@ -172,21 +172,21 @@ def _refine(K, solve, B: np.ndarray, rtol: float):
     return None
 
 
-def _null_space_step(problem: Problem, st: State, opts, backend, rhs, rtol, carry=None):
+def _null_space_step(problem: Problem, st: State, opts, solver, rhs, rtol, carry=None):
     r"""Solve :math:`K\,\delta v - \delta\kappa\,\mathbf 1 = \kappa - \mu` for :math:`(\delta v, \delta\kappa)`.
 
     Returns ``dv, dk`` and what the next step on the same grid takes as ``carry``.
 
     With the density linearised, :math:`K` is the exact derivative of the residual
-    (:meth:`~mkgrid.solvers.problem.Problem.newton_matrices`): factored as it is by the direct backend; the
-    multigrid backend's V-cycle is built from the monotone matrix beside it, the Krylov iteration runs on
+    (:meth:`~mkgrid.solvers.problem.Problem.newton_matrices`): factored as it is by the direct solver; the
+    multigrid solver's V-cycle is built from the monotone matrix beside it, the Krylov iteration runs on
     :math:`K`, and where that fails the monotone matrix gives the step.
 
-    Direct backend: by pinning (two solves with one factorisation, both right-hand sides at once).  The
+    Direct solver: by pinning (two solves with one factorisation, both right-hand sides at once).  The
     factorisation of an earlier step is kept: the next step first tries it as the preconditioner of a few
     Richardson iterations to the forcing tolerance ``rtol`` (:func:`_refine`), and factors its own matrix
     only where they do not converge fast.
-    Multigrid backend: with the shifted :math:`K_\varepsilon = K + \varepsilon I`,
+    Multigrid solver: with the shifted :math:`K_\varepsilon = K + \varepsilon I`,
     whose near-null vector is exactly :math:`\mathbf 1` (represented on every
     grid level, unlike the pinned matrix's, so the V-cycle keeps its speed):
     :math:`K_\varepsilon y = \kappa - \mu`, :math:`\delta v = y - \bar y\mathbf 1`,
@@ -195,7 +195,7 @@ def _null_space_step(problem: Problem, st: State, opts, backend, rhs, rtol, carr
     :math:`\varepsilon/\lambda_1 \approx 3\cdot10^{-4}` (an inexact Newton step).
     """
     carry = carry if isinstance(carry, _Carry) else _Carry()
-    exact = backend.name == "direct"
+    exact = solver.name == "direct"
     shift = 0.0 if exact else NULL_SPACE_SHIFT
     if opts.linearize_density:
         K, M = problem.newton_matrices(st, pin=exact, shift=shift)
@@ -209,7 +209,7 @@ def _null_space_step(problem: Problem, st: State, opts, backend, rhs, rtol, carr
         problem.timer.solve += time.perf_counter() - t
         if Y is None:
             t = time.perf_counter()
-            carry.solve = backend.setup(K)
+            carry.solve = solver.setup(K)
             problem.timer.setup += time.perf_counter() - t
             t = time.perf_counter()
             Y = carry.solve(B)
@@ -218,7 +218,7 @@ def _null_space_step(problem: Problem, st: State, opts, backend, rhs, rtol, carr
         dk = -y1[problem.pin] / y2[problem.pin]
         return y1 + dk * y2, dk, carry
     t = time.perf_counter()
-    solve = backend.setup(K, preconditioner=M)
+    solve = solver.setup(K, preconditioner=M)
     problem.timer.setup += time.perf_counter() - t
     t = time.perf_counter()
     try:
@@ -228,7 +228,7 @@ def _null_space_step(problem: Problem, st: State, opts, backend, rhs, rtol, carr
             raise
         # the exact derivative is no M-matrix where the drift is strong: the monotone matrix still gives a step
         log.info("cells %s: the exact Newton matrix failed (%s); the monotone one instead", problem.grid.cells, e)
-        y1 = backend.setup(M)(rhs, rtol=rtol)
+        y1 = solver.setup(M)(rhs, rtol=rtol)
     problem.timer.solve += time.perf_counter() - t
     mean = float(np.mean(y1))
     return y1 - mean, -NULL_SPACE_SHIFT * mean, carry

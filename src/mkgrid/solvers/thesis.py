@@ -92,7 +92,7 @@ STOPPING = {
 }
 
 
-def thesis_algorithm(problem: Problem, opts: ThesisOptions, v0: np.ndarray, backend, *,
+def thesis_algorithm(problem: Problem, opts: ThesisOptions, v0: np.ndarray, solver, *,
                      reading: Reading | None = None, observer=None) -> Outcome:
     r"""Algorithm 1: policy iteration regularised by an adaptive :math:`\lambda`, (3.39).
 
@@ -125,7 +125,7 @@ def thesis_algorithm(problem: Problem, opts: ThesisOptions, v0: np.ndarray, back
 
     Parameters
     ----------
-    problem, opts, v0, backend
+    problem, opts, v0, solver
         The discrete system, the options, the start :math:`v = u - \tfrac12|x|^2`
         and the linear solver.
     reading : Reading, optional
@@ -167,7 +167,7 @@ def thesis_algorithm(problem: Problem, opts: ThesisOptions, v0: np.ndarray, back
         K = problem.matrix(st)
         while True:
             try:
-                dv = _regularised_step(problem, backend, K, R, lam)  # step 6
+                dv = _regularised_step(problem, solver, K, R, lam)  # step 6
             except LinearSolverError as e:
                 return _done(st, Status.LINEAR_SOLVER_FAILED, f"iteration {m}: {e} (lambda = {lam:.0e})",
                              m, fevals, history)
@@ -208,11 +208,11 @@ def thesis_algorithm(problem: Problem, opts: ThesisOptions, v0: np.ndarray, back
                  f"(||R|| = {reading.residual(st.value):.2e}, tol = {tol:.1e})", opts.maxiter, fevals, history)
 
 
-def _regularised_step(problem: Problem, backend, K, R: np.ndarray, lam: float) -> np.ndarray:
+def _regularised_step(problem: Problem, solver, K, R: np.ndarray, lam: float) -> np.ndarray:
     K_lam = K.copy()
     K_lam.data[problem.pattern.diagonal] += lam
     t = time.perf_counter()
-    solve = backend.setup(K_lam)
+    solve = solver.setup(K_lam)
     problem.timer.setup += time.perf_counter() - t
     t = time.perf_counter()
     dv = solve(-R.ravel(), rtol=1e-10).reshape(problem.grid.shape)
