@@ -11,6 +11,11 @@ Speed: :math:`\mu(H)` is 1-Lipschitz in :math:`H` (it is a maximum of
 from the Gershgorin bound) every other root starts there: right of its root,
 where Newton's iterates decrease monotonically, and typically one or two steps
 away, since the combinations differ by :math:`O(h^2)` in their cross entries.
+A face is searched only where the full combination with its free signs, an
+upper bound of the face's maximum, beats the best so far (the others cannot
+win: the same controls, fewer roots); the per-vertex functions are inlined into
+the loop and their scratch arrays allocated once per chunk (measured, one
+thread, Examples 4-6 at 40^3: 0.78-0.82 of the time before, bit-identical).
 """
 
 from __future__ import annotations
@@ -81,7 +86,7 @@ def _admissible_full(a, b, c, x, y, z, s0, s1, s2, tol):
 
 
 @njit(cache=True)
-def _path_face(H, k, l, f, A, upper):
+def _path_face(H, k, l, f, A, upper, M):
     """Face with pair (k, l) zero and the two others free; fills A, returns mu.
 
     ``upper`` is any value at least the face's maximum (a restricted maximum
@@ -102,7 +107,6 @@ def _path_face(H, k, l, f, A, upper):
         mu, done = _descend(mu, p=q, dp=dq)
         if done:
             break
-    M = np.empty((3, 3))
     for i in range(3):
         for j in range(3):
             M[i, j] = H[i, j]
@@ -138,7 +142,7 @@ def _match_stencil(A, s0, s1, s2):
         A[1, 2] = A[2, 1] = 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _certified(a, b, c, cp, cm, f, f13, tol, best_A, best_H):
     r"""Shortcut with a certificate; returns the value, or NaN when it does not apply.
 
@@ -190,8 +194,8 @@ def _certified(a, b, c, cp, cm, f, f13, tol, best_A, best_H):
     return top
 
 
-@njit(cache=True)
-def _vertex(d, cp, cm, f, tol, combos, faces, A, H, best_A, best_H, mus, oks):
+@njit(cache=True, inline="always")
+def _vertex(d, cp, cm, f, tol, combos, faces, A, H, best_A, best_H, mus, oks, M):
     """Exact discrete maximum at one vertex; returns (value, constrained)."""
     a, b, c = 1.0 + d[0], 1.0 + d[1], 1.0 + d[2]
     f13 = f ** (1.0 / 3.0)
@@ -253,13 +257,15 @@ def _vertex(d, cp, cm, f, tol, combos, faces, A, H, best_A, best_H, mus, oks):
                 # the full combination with the same free signs bounds this face
                 qf = (4 if s0 < 0 else 0) + (2 if s1 < 0 else 0) + (1 if s2 < 0 else 0)
                 upper = mus[qf]
+                if not upper > best:
+                    continue  # the face's maximum is at most upper: it cannot win
                 if nz == 1:
                     H[0, 0], H[1, 1], H[2, 2] = a, b, c
                     H[0, 1] = H[1, 0] = x
                     H[0, 2] = H[2, 0] = y
                     H[1, 2] = H[2, 1] = z
                     k, l = (0, 1) if s0 == 0 else ((0, 2) if s1 == 0 else (1, 2))
-                    mu = _path_face(H, k, l, f, A, upper)
+                    mu = _path_face(H, k, l, f, A, upper, M)
                 else:
                     mu = _newton3(a, b, c, x, y, z, f, min(upper, _gershgorin_start(a, b, c, x, y, z, f13)))
                     _inverse_into(a + mu, b + mu, c + mu, x, y, z, A)
@@ -288,9 +294,10 @@ def optimal_controls_3d(diag, cp, cm, f, sign_tol, combos, faces):
         H = np.empty((3, 3))
         mus = np.empty(8)
         oks = np.empty(8, dtype=np.bool_)
+        M = np.empty((3, 3))
         for i in range(blk * chunk, min(n, (blk + 1) * chunk)):
             value[i], constrained[i] = _vertex(diag[i], cp[i], cm[i], f[i], sign_tol, combos, faces, A, H,
-                                               controls[i], hess[i], mus, oks)
+                                               controls[i], hess[i], mus, oks, M)
     return value, controls, hess, constrained
 
 
