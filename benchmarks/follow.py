@@ -1,6 +1,7 @@
 """Following a moving density (issue 7): 50 frames of a moving bump at 64², cold solves against mkgrid.follow.
 
-Run: ``python benchmarks/follow.py`` (prints JSON); ``benchmarks/run.py --full`` runs it in a subprocess and
+Run: ``python benchmarks/follow.py [--cpu]`` (prints JSON; ``--cpu``: every timing in CPU time of this process);
+``benchmarks/run.py --full`` runs it in a subprocess and
 renders the table in BENCHMARKS.md.  Both sides run in this one process, one after the other, after a warm-up
 solve (start-up excluded from both).  Every warm frame is checked against its cold solve (max vertex difference).
 
@@ -77,6 +78,8 @@ def map_case(points: int = 10**6, n: int = 128) -> dict:
 
 
 def main() -> None:
+    if "--cpu" in sys.argv[1:]:  # CPU time of this process (a shared machine), as benchmarks/small_grids.py --cpu
+        time.perf_counter = time.process_time
     out = {"follow": follow_case(), "map": map_case()}
     json.dump(out, sys.stdout, indent=1)
     sys.stdout.write("\n")

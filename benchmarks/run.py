@@ -123,7 +123,18 @@ def run_extra(timeout: float) -> dict:
     if small.returncode != 0:
         raise RuntimeError(f"benchmarks/small_grids.py: {small.stderr.strip().splitlines()[-1]}")
     extra["small"] = small.stdout
+    extra["memory"] = _memory().measure(_memory().FULL_SIZES, timeout)  # issue 12: 64^3 ... 256^3, fresh processes
     return extra
+
+
+def _memory():
+    """benchmarks/memory.py as a module (this folder is no package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("memory_benchmark", HERE / "memory.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def small_grid_times(text: str) -> dict:
@@ -276,6 +287,8 @@ def render(rows, command, header) -> str:
                          f"{'yes' if same else 'no'} |")
     if header.get("extra"):
         lines += render_extra(header["extra"], by, total if len(thesis_runs) == 24 else None)
+        if header["extra"].get("memory"):
+            lines += _memory().render(header["extra"]["memory"], "python benchmarks/memory.py --full")
     lines += ["", "![time against vertices](benchmarks/scaling.png)", ""]
     for k, dim in ((1, 2), (4, 3)):
         pts = sorted(((n + 1) ** dim, r["wall_time_s"]) for (e, n, m), r in by.items() if e == k and m == "newton")

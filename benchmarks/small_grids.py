@@ -12,6 +12,11 @@ stays well below 1e-3, three significant digits of the reported error).
 ``/tmp/small-old/src``) in the same process, the two interleaved run by run,
 so that both see the same load on a shared machine.
 
+``--cpu`` times CPU time instead (``time.perf_counter`` replaced by
+``time.process_time`` for the whole run, so the solve's own timings are CPU
+seconds of this process): on a machine shared with other work, with
+``NUMBA_NUM_THREADS=1``, the numbers then do not move with the load.
+
 Run with ``python benchmarks/small_grids.py`` (``--repeats``, ``--sizes`` and
 ``--examples`` narrow it).
 """
@@ -56,7 +61,12 @@ def main(argv=None):
     ap.add_argument("--sizes", type=int, nargs="*", default=list(SIZES))
     ap.add_argument("--examples", type=int, nargs="*", default=[1, 2, 3])
     ap.add_argument("--compare", metavar="PATH", help="also time the mkgrid package in PATH, interleaved")
+    ap.add_argument("--cpu", action="store_true", help="CPU time of this process instead of wall-clock time")
     args = ap.parse_args(argv)
+    if args.cpu:
+        import time
+
+        time.perf_counter = time.process_time  # every timing of the solves (both packages) in CPU seconds
     packages = {"this": mkgrid}
     if args.compare:
         packages["compare"] = load_copy(args.compare)
@@ -89,7 +99,8 @@ def main(argv=None):
             if args.compare:
                 row += f" {best['compare'] / best['this']:>8.1f}"
             print(row, flush=True)
-    print(f"# wall_time_s, best of {args.repeats} (ms); steps = Newton steps on all levels of the nested solve;",
+    clock = " (CPU time)" if args.cpu else ""
+    print(f"# wall_time_s{clock}, best of {args.repeats} (ms); steps = Newton steps on all levels of the nested solve;",
           "vertex diff / est. = max |vertices - vertices(tol=1e-10)| / estimated error")
 
 

@@ -72,3 +72,59 @@ def test_grid_quality_and_diagnose_use_the_same_numbers_on_either_path(monkeypat
     d_slow = diagnostics.diagnose(v, g.points, density, g)[0]
     assert d_fast.as_dict() == pytest.approx(d_slow.as_dict(), rel=1e-12)
     assert d_fast.tangled_cells > 0
+
+
+@pytest.mark.parametrize("cells, box, amplitude", [c for c in CASES if len(c[0]) == 2])
+@pytest.mark.parametrize("orientation", [1.0, -1.0])
+def test_serial_and_parallel_2d_quality_kernels_agree_with_the_reference(cells, box, amplitude, orientation):
+    """Both 2-D kernels (serial below SERIAL_BELOW cells, parallel above) give the NumPy reference's angles to
+    rounding and its inversion and aspect exactly (the same products and differences)."""
+    from mkgrid import _cellkernels
+
+    g, v = _perturbed(cells, box, amplitude, seed=11)
+    ref = quality._box_kernel(quality._grid_corners(v, 0, cells[0]), orientation)
+    for kernel in (_cellkernels._quality_serial_2d, _cellkernels._quality_parallel_2d):
+        tmin, tmax, inverted, aspect = kernel(np.ascontiguousarray(v), orientation)
+        np.testing.assert_allclose(tmin.ravel(), ref[0], rtol=0, atol=1e-10)
+        np.testing.assert_allclose(tmax.ravel(), ref[1], rtol=0, atol=1e-10)
+        np.testing.assert_array_equal(inverted.ravel(), ref[2])
+        np.testing.assert_array_equal(aspect.ravel(), ref[3])
+
+
+@pytest.mark.parametrize("cells, box, amplitude", [c for c in CASES if len(c[0]) == 2])
+def test_one_pass_2d_diagnostics_equal_the_references(cells, box, amplitude):
+    """Edge-mean Jacobian, smallest corner Jacobian and clipped centres in one pass: bit for bit the NumPy
+    functions' values (the same operations in the same order); vertices pushed outside the box are clipped."""
+    from mkgrid._cellkernels import diagnose_2d
+
+    g, v = _perturbed(cells, box, amplitude, seed=5)
+    v[0, 0] -= 0.3 * g.spacing  # outside the box: its cell's centre may be clipped
+    J, corners, centres = diagnose_2d(np.ascontiguousarray(v), np.asarray(g.spacing), g.lower, g.upper)
+    np.testing.assert_array_equal(J, diagnostics.cell_jacobian(v, g.spacing))
+    np.testing.assert_array_equal(corners, diagnostics.corner_jacobians(v, g.spacing).min(axis=0))
+    np.testing.assert_array_equal(centres, np.clip(diagnostics.cell_centres(v), g.lower, g.upper))
+
+
+def test_counts_of_outside_vertices_and_nonmonotone_stencils():
+    """The compiled counts against the NumPy definitions: vertices outside the box (or not finite), stencils
+    that break (3.10)/(3.12) on square and on unequal cells."""
+    from mkgrid._cellkernels import count_nonmonotone
+    from mkgrid.grid import axis_scales
+    from mkgrid.stencils import monotone_violations
+
+    g = Grid((6, 4), 2, box=((0, 2), (0, 1)))
+    v = g.points.copy()
+    v[1, 1, 0] = np.nan        # not finite: counted
+    v[2, 3] = (2.5, 0.5)       # outside along x: counted
+    v[0, 0] = (-1e-13, 0.0)    # within the slack of 1e-12 of a side (2e-12 along x): inside
+    v[0, 4] = (0.0, 1 + 2e-12)  # beyond the slack along y (1e-12): counted
+    assert diagnostics.outside_vertices(v, box=g.box) == 3
+    rng = np.random.default_rng(0)
+    for d, spacing in ((2, (0.1, 0.1)), (2, (0.2, 0.05)), (3, (0.1, 0.1, 0.1)), (3, (0.1, 0.2, 0.05))):
+        A = rng.uniform(-0.3, 1.0, (500, d, d))
+        A = 0.5 * (A + np.swapaxes(A, -1, -2))
+        s = axis_scales(spacing)
+        scaled = not np.allclose(s, 1.0, rtol=0, atol=1e-15)
+        got = count_nonmonotone(A, np.multiply.outer(s, s), scaled, 1e-10)
+        want = int(monotone_violations(A, h=spacing).sum())
+        assert got == want and 0 < want < 500

@@ -206,3 +206,31 @@ def test_example_6_keeps_finite_differences():
     """The 3-D spiral jumps across the line x = 0.7, y = 0.5 (its angle ignores z): its gradient is unbounded
     there, and the Newton drift keeps the bounded quarter-cell differences."""
     assert not example(6).density.has_gradient
+
+
+def test_quadrature_levels_from_four_panels_and_their_cached_nodes():
+    """2-D starts at 4 panels of 10 Gauss points per axis: a smooth density ends after 40^2 + 80^2 evaluations
+    with the 8-panel value (its error far below the estimate), one that needs finer panels goes on doubling to
+    the same finest level as before (256 panels); the cached nodes are read-only."""
+    from mkgrid import density as density_module
+
+    r = gauss_legendre_mass(lambda x, y: np.exp(x + 2 * y), 2)
+    exact = (np.e - 1) * (np.e**2 - 1) / 2
+    assert r.converged and r.evaluations == 40**2 + 80**2
+    assert r.mass == pytest.approx(exact, rel=1e-14)
+    narrow = gauss_legendre_mass(lambda x, y: 1 + np.exp(-((x - 0.3) ** 2 + (y - 0.6) ** 2) / 1e-4), 2)
+    # the exact mass (the Gaussian lies well inside the square): 1 + pi * 1e-4
+    assert narrow.converged and narrow.mass == pytest.approx(1 + np.pi * 1e-4, rel=1e-9)
+    assert narrow.evaluations > 40**2 + 80**2
+    nodes, weights, mesh, W = density_module._level(4, ((), ()), ((0.0, 1.0), (0.0, 1.0)), 10)
+    assert mesh[0].shape == (40, 40) and not mesh[0].flags.writeable and not W.flags.writeable
+    assert W.sum() == pytest.approx(1.0, rel=1e-14)
+
+
+@pytest.mark.parametrize("bad, kind", [(np.nan, "not finite"), (np.inf, "not finite"), (-np.inf, "not finite"),
+                                       (0.0, "not positive"), (-1.0, "not positive")])
+def test_one_bad_quadrature_node_is_found(bad, kind):
+    """The values' quick test (minimum and maximum) passes to the full one wherever a node is bad."""
+    dens = Density(lambda x, y: np.where((x > 0.49) & (x < 0.5) & (y > 0.49) & (y < 0.5), bad, 1.0), 2, name="hole")
+    with pytest.raises(InputError, match=f"'hole' is {kind} at x=0.49.*quadrature node"):
+        dens.mass()

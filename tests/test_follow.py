@@ -50,10 +50,49 @@ def test_extrapolated_warm_starts_need_no_more_fine_iterations(moving):
     assert mean["warm"] <= mean["cold"] and mean["warm"] <= mean["last"], mean
     start = {name: np.mean([[h for h in r.history if h.grid_n == 32][0].residual for r in runs[2:]])
              for name, runs in (("warm", warm), ("last", last))}
-    assert start["warm"] < 0.5 * start["last"], start
+    # both guesses carry the two-grid correction (below), which removes most of what the extrapolation removes
+    assert start["warm"] < start["last"], start
     # a frame that repeats the previous density starts at the solution
     same = list(mkgrid.follow([_bump(0.3)] * 3, n=16, tol=1e-9))
     assert same[2].iterations <= 1 and np.abs(same[2].vertices - same[0].vertices).max() < 1e-8
+
+
+def test_two_grid_correction_starts_the_fine_grid_closer(moving, monkeypatch):
+    """The estimate's grid is solved first and the interpolated change it made to its guess corrects the fine
+    guess: the first fine residual falls to at most half of the plain extrapolation's (measured at 20 frames,
+    32^2, tol 1e-9: 0.24 of it, 2.6 fine iterations a frame against 3.0) and no more fine iterations are
+    needed; the grids are those of the cold solves."""
+    import importlib
+
+    follow_module = importlib.import_module("mkgrid.solvers.follow")
+    cold, warm = moving
+    frames = [_bump(k / 19) for k in range(20)]
+    monkeypatch.setattr(follow_module, "_corrected", lambda guess, coarse_guess, coarse_solution, axes: guess)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plain = list(mkgrid.follow(frames, n=32, tol=1e-9))
+    start = {name: np.mean([[h for h in r.history if h.grid_n == 32][0].residual for r in runs[2:]])
+             for name, runs in (("corrected", warm), ("plain", plain))}
+    assert start["corrected"] < 0.5 * start["plain"], start
+    assert np.mean([r.iterations for r in warm[2:]]) <= np.mean([r.iterations for r in plain[2:]])
+    for c, w in zip(cold, warm):
+        assert np.abs(c.vertices - w.vertices).max() < 1e-5
+
+
+def test_corrected_guess_is_the_interpolated_coarse_change():
+    """_corrected adds the cubic interpolation of (coarse solution - coarse guess): exact for a cubic change."""
+    import importlib
+
+    from mkgrid.grid import Grid
+
+    follow_module = importlib.import_module("mkgrid.solvers.follow")
+    fine, coarse = Grid(8, 2), Grid(4, 2)
+    change = lambda p: (p[..., 0] - 0.5) ** 3 + 0.5 * p[..., 1] ** 2  # noqa: E731
+    guess = np.zeros(fine.shape)
+    out = follow_module._corrected(guess, np.zeros(coarse.shape), change(coarse.points), (0, 1))
+    # interior midpoints two or more cells from the boundary: exact for cubics
+    np.testing.assert_allclose(out[2:-2, 2:-2], change(fine.points)[2:-2, 2:-2], rtol=0, atol=1e-14)
+    np.testing.assert_array_equal(out[::2, ::2], change(coarse.points))
 
 
 def test_follow_is_lazy_and_accepts_any_density_kind():

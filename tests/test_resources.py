@@ -18,7 +18,8 @@ GIB, MIB = 2**30, 2**20
 # Resident-set peaks of whole solve processes (default method): BENCHMARKS.md and measurements on a 2-core EPYC.
 MEASURED_PEAK_MIB = {
     (2, 256): 233, (2, 512): 424, (2, 768): 715, (2, 1024): 1185, (2, 2048): 4154,
-    (3, 40): 290, (3, 64): 646, (3, 80): 1044, (3, 96): 1638, (3, 128): 3595, (3, 160): 7208,
+    # 3-D: Example 4 since issue 12 (multigrid in the stencil format, levels released; benchmarks/memory.py)
+    (3, 40): 251, (3, 80): 510, (3, 128): 1312, (3, 256): 8614,
 }
 
 

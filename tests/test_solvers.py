@@ -404,7 +404,8 @@ def test_reused_factorisation_gives_the_newton_step():
     x = g.points
     st0 = prob.evaluate(v + 2e-4 * np.cos(np.pi * x[..., 0]) * np.cos(2 * np.pi * x[..., 1]))
     rhs0 = -(st0.value - st0.value.mean()).ravel()
-    solver = DirectSolver()
+    # SuperLU's factors (a 17^2 band LU is cheaper to redo than to iterate with: it offers no reuse, below)
+    solver = DirectSolver(band=False)
     _, _, carry = _null_space_step(prob, st0, opts, solver, rhs0, 1e-10, _Carry())
     assert solver.stats.setups == 1
     st1 = prob.evaluate(v)
@@ -432,10 +433,16 @@ def test_reused_factorisation_gives_the_newton_step():
         newton.REUSE_ITERATIONS = limit
     assert solver.stats.setups == 1
     other = Problem(g, dens, average=True).matrix(st0, drift=False, pin=True)
-    unrelated = _Carry(solve=DirectSolver().setup(2.0 * other + 0.5 * other.T))
+    unrelated = _Carry(solve=DirectSolver(band=False).setup(2.0 * other + 0.5 * other.T))
     solver = DirectSolver()
     _null_space_step(prob, st1, opts, solver, rhs1, 1e-10, unrelated)
     assert solver.stats.setups == 1
+    # the band LU of this 17^2 grid allows no Richardson iteration: the next step factors its own matrix
+    band = DirectSolver()
+    _, _, carry = _null_space_step(prob, st0, opts, band, rhs0, 1e-10, _Carry())
+    assert carry.solve.reuse_iterations == 0
+    _null_space_step(prob, st1, opts, band, rhs1, 1e-3, carry)
+    assert band.stats.setups == 2 and band.stats.solves == 2
 
 
 @pytest.mark.parametrize("number", [1, 2, 3])
@@ -448,4 +455,4 @@ def test_small_grids_give_the_tight_answer(number, n):
     assert fast.converged and ref.converged
     assert np.max(np.abs(fast.vertices - ref.vertices)) < 1e-3 * fast.estimate.error
     assert abs(fast.estimate.error - ref.estimate.error) < 1e-3 * ref.estimate.error
-    assert fast.linear_solver == ("direct" if n <= 16 else "multigrid")
+    assert fast.linear_solver == ("direct" if n <= 32 else "multigrid")  # up to 33^2 vertices: the band LU

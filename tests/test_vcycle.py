@@ -220,7 +220,11 @@ def test_default_uses_the_compiled_cycle():
 @pytest.mark.parametrize("smoother, tol", [("lexicographic", 1e-12), ("multicolour", 1e-6)])
 def test_solve_gives_the_same_vertices_with_either_preconditioner(monkeypatch, smoother, tol):
     """Whole solves: the compiled path with PyAMG's cycle gives PyAMG's vertices to rounding; the multicolour
-    cycle (other inexact Newton steps) the same vertices to the solve's accuracy."""
+    cycle (other inexact Newton steps) the same vertices to the solve's accuracy.
+
+    For the comparison to rounding every Newton step builds its own V-cycle (``reuse=False``): a reused
+    hierarchy is updated in place on the compiled path (its finest level replaced, issue 12) but kept whole on
+    the CSR path, so with reuse the two precondition with different operators (measured 2.9e-9 apart)."""
     used = []
 
     def spy(self, A):
@@ -233,14 +237,16 @@ def test_solve_gives_the_same_vertices_with_either_preconditioner(monkeypatch, s
     def choose(self):
         post_init(self)
         self.smoother = smoother
+        self.reuse = smoother != "lexicographic"
 
     monkeypatch.setattr(MultigridSolver, "__post_init__", choose)
-    compiled = mkgrid.solve(1, n=32)
+    # multigrid named: under "auto" grids up to 33^2 vertices are solved by the band LU
+    compiled = mkgrid.solve(1, n=32, linear_solver="multigrid")
     assert used and all(used)
     used.clear()
     with monkeypatch.context() as m:
         m.setattr(linalg, "_compiled_vcycle_available", lambda: False)
-        plain = mkgrid.solve(1, n=32)
+        plain = mkgrid.solve(1, n=32, linear_solver="multigrid")
     assert used and not any(used)
     assert compiled.report()["linear_solver"] == "multigrid"
     assert np.max(np.abs(compiled.vertices - plain.vertices)) < tol

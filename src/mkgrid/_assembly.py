@@ -41,7 +41,8 @@ from itertools import product
 import numpy as np
 from numba import njit, prange
 
-__all__ = ["INT32_MAX", "index_dtype", "structure", "fold_maps", "operator_data", "warm_up"]
+__all__ = ["INT32_MAX", "index_dtype", "structure", "fold_maps", "operator_data", "stencil_codes", "stencil_data",
+           "warm_up"]
 
 #: the largest row / entry count of int32 index arrays (SciPy's own limit)
 INT32_MAX = int(np.iinfo(np.int32).max)
@@ -274,15 +275,15 @@ def _drift(ck, plus, minus, centre, mode, two_h, h):
 
 
 @njit(cache=True, inline="always")
-def _put2(out, base, rank, C, D, row, has_drift, mode, inv_pair, hk2, two_h, hs):
-    ap, am, mag = _pair(C[row, 0, 1], inv_pair[0])
+def _put2(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_h, hs):
+    ap, am, mag = _pair(C[crow, 0, 1], inv_pair[0])
     absum0 = 0.0 + mag
     absum1 = 0.0 + mag
     centre = 0.0 - 2.0 * mag
-    diag0 = C[row, 0, 0] / hk2[0]
+    diag0 = C[crow, 0, 0] / hk2[0]
     p0 = m0 = absum0 - diag0
     centre += 2.0 * diag0
-    diag1 = C[row, 1, 1] / hk2[1]
+    diag1 = C[crow, 1, 1] / hk2[1]
     p1 = m1 = absum1 - diag1
     centre += 2.0 * diag1
     if has_drift:
@@ -300,22 +301,22 @@ def _put2(out, base, rank, C, D, row, has_drift, mode, inv_pair, hk2, two_h, hs)
 
 
 @njit(cache=True, inline="always")
-def _put3(out, base, rank, C, D, row, has_drift, mode, inv_pair, hk2, two_h, hs):
-    ap01, am01, mag01 = _pair(C[row, 0, 1], inv_pair[0])
-    ap02, am02, mag02 = _pair(C[row, 0, 2], inv_pair[1])
-    ap12, am12, mag12 = _pair(C[row, 1, 2], inv_pair[2])
+def _put3(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_h, hs):
+    ap01, am01, mag01 = _pair(C[crow, 0, 1], inv_pair[0])
+    ap02, am02, mag02 = _pair(C[crow, 0, 2], inv_pair[1])
+    ap12, am12, mag12 = _pair(C[crow, 1, 2], inv_pair[2])
     # absum[k] += mag, centre -= 2 * mag, pair by pair
     absum0 = (0.0 + mag01) + mag02
     absum1 = (0.0 + mag01) + mag12
     absum2 = (0.0 + mag02) + mag12
     centre = ((0.0 - 2.0 * mag01) - 2.0 * mag02) - 2.0 * mag12
-    diag0 = C[row, 0, 0] / hk2[0]
+    diag0 = C[crow, 0, 0] / hk2[0]
     p0 = m0 = absum0 - diag0
     centre += 2.0 * diag0
-    diag1 = C[row, 1, 1] / hk2[1]
+    diag1 = C[crow, 1, 1] / hk2[1]
     p1 = m1 = absum1 - diag1
     centre += 2.0 * diag1
-    diag2 = C[row, 2, 2] / hk2[2]
+    diag2 = C[crow, 2, 2] / hk2[2]
     p2 = m2 = absum2 - diag2
     centre += 2.0 * diag2
     if has_drift:
@@ -344,12 +345,13 @@ def _put3(out, base, rank, C, D, row, has_drift, mode, inv_pair, hk2, two_h, hs)
 
 
 @njit(cache=True, inline="always")
-def _put(out, base, rank, C, D, row, has_drift, mode, inv_pair, hk2, two_h, hs):
-    """Offset j's coefficient at vertex ``row`` (controls ``C``, drift ``D``) into ``out[base + rank[j]]``."""
+def _put(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_h, hs):
+    """Offset j's coefficient at vertex ``row`` (controls ``C[crow]``, drift ``D[row]``) into
+    ``out[base + rank[j]]``."""
     if C.shape[1] == 2:
-        _put2(out, base, rank, C, D, row, has_drift, mode, inv_pair, hk2, two_h, hs)
+        _put2(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_h, hs)
     else:
-        _put3(out, base, rank, C, D, row, has_drift, mode, inv_pair, hk2, two_h, hs)
+        _put3(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_h, hs)
 
 
 @njit(cache=True, parallel=True)
@@ -369,11 +371,11 @@ def _fill_data(cells, slot, first, weights, indptr, diagonal, controls, drift, h
             state = _row_state(outer, i, m, last)
             ptr = np.int64(indptr[row])
             if state == 0:
-                _put(data, ptr, inside, controls, drift, row, has_drift, mode, inv_pair, hk2, two_h, hs)
+                _put(data, ptr, inside, controls, row, drift, row, has_drift, mode, inv_pair, hk2, two_h, hs)
             else:
                 # on a face: each offset into its merged column in offset order, the first by assignment (the
                 # order of StencilPattern.assemble: the gather, then np.add.at)
-                _put(coef, 0, iota, controls, drift, row, has_drift, mode, inv_pair, hk2, two_h, hs)
+                _put(coef, 0, iota, controls, row, drift, row, has_drift, mode, inv_pair, hk2, two_h, hs)
                 for j in range(n_off):
                     if first[state, j]:
                         data[ptr + slot[state, j]] = coef[j]
@@ -426,6 +428,155 @@ def operator_data(cells, offs, indptr, diagonal, controls, hs, drift=None, schem
     return data
 
 
+# ---------------------------------------------------------------------------------------------------------------
+# values in the stencil format of mkgrid._vcycle.StencilHierarchy
+#
+# Row i holds the coefficient of each displacement code (9 dx + 3 dy + dz + 13 on the grid embedded in 3-D, leading
+# axes of one vertex) at vals[i m + position of the code]: the layout StencilHierarchy converts a CSR matrix into.
+# Assembling into it directly spares the CSR values (and the pattern's index arrays): one array per matrix, which
+# is the multigrid hierarchy's finest level and the Krylov operator at once.
+
+
+def stencil_codes(d: int, offs) -> np.ndarray:
+    """The sorted codes of the stencil ``offs`` on a ``d``-dimensional grid (the codes of its finest level)."""
+    offs = np.asarray(offs, dtype=np.int64)
+    full = np.zeros((offs.shape[0], 3), dtype=np.int64)
+    full[:, 3 - d:] = offs
+    return np.unique(9 * full[:, 0] + 3 * full[:, 1] + full[:, 2] + 13)
+
+
+@lru_cache(maxsize=16)
+def _stencil_tables(d, offs_bytes, offs_shape):
+    """Per face state (as :func:`_tables`) and offset: the position of its reflected displacement's code among
+    :func:`stencil_codes`, and whether it is the first offset of that position; and the centre's position."""
+    offs = np.frombuffer(offs_bytes, dtype=np.int64).reshape(offs_shape)
+    codes = stencil_codes(d, offs)
+    n_states, n_off = 3**d, offs.shape[0]
+    cpos = np.zeros((n_states, n_off), dtype=np.int64)
+    first = np.zeros((n_states, n_off), dtype=np.bool_)
+    for faces in product(range(3), repeat=d):
+        state = sum(f * 3**k for k, f in enumerate(faces))
+        g = offs.copy()
+        for k, f in enumerate(faces):
+            if f:
+                g[:, k] = np.abs(g[:, k]) * (1 if f == 1 else -1)
+        full = np.zeros((n_off, 3), dtype=np.int64)
+        full[:, 3 - d:] = g
+        pos = np.searchsorted(codes, 9 * full[:, 0] + 3 * full[:, 1] + full[:, 2] + 13)
+        cpos[state] = pos
+        _, first_j = np.unique(pos, return_index=True)
+        first[state, first_j] = True
+    centre = int(np.searchsorted(codes, 13))
+    for a in (codes, cpos, first):
+        a.setflags(write=False)
+    return codes, cpos, first, centre
+
+
+@njit(cache=True, parallel=True)
+def _fill_stencil(cells, cpos, first, weights, m, centre, controls, rows, row_controls, drift, has_drift, mode,
+                  inv_pair, hk2, two_h, hs, shift, pin, out, compare):
+    n_off = cpos.shape[1]
+    mlen = cells[cells.shape[0] - 1] + 1
+    last = weights[cells.shape[0] - 1]
+    n = out.shape[0] // m
+    n_lines = n // mlen
+    differ = np.zeros(n_lines, dtype=np.int64)
+    for line in prange(n_lines):
+        coef = np.empty(n_off)
+        vals = np.empty(m)
+        iota = np.arange(n_off)
+        outer = _line_state(line, cells, weights)
+        r = np.searchsorted(rows, line * mlen)
+        count = 0
+        for i in range(mlen):
+            row = line * mlen + i
+            state = _row_state(outer, i, mlen, last)
+            # the controls of the row: its own, or the ones given for the rows ``rows`` (sorted)
+            if r < rows.shape[0] and rows[r] == row:
+                _put(coef, 0, iota, row_controls, r, drift, row, has_drift, mode, inv_pair, hk2, two_h, hs)
+                r += 1
+            else:
+                _put(coef, 0, iota, controls, row, drift, row, has_drift, mode, inv_pair, hk2, two_h, hs)
+            if state == 0:
+                for j in range(n_off):
+                    vals[cpos[0, j]] = coef[j]
+            else:  # folded into merged columns in offset order, as operator_data does; the others are zero
+                for a in range(m):
+                    vals[a] = 0.0
+                for j in range(n_off):
+                    if first[state, j]:
+                        vals[cpos[state, j]] = coef[j]
+                    else:
+                        vals[cpos[state, j]] += coef[j]
+            if shift != 0.0:
+                vals[centre] += shift
+            if row == pin:
+                vals[centre] *= 2.0
+            base = row * m
+            if compare:
+                for a in range(m):
+                    if out[base + a] != vals[a]:
+                        count += 1
+                        break
+            else:
+                for a in range(m):
+                    out[base + a] = vals[a]
+        differ[line] = count
+    return differ.sum()
+
+
+def stencil_data(cells, offs, controls, hs, drift=None, scheme="upwind", shift=0.0, pin=None, rows=None,
+                 row_controls=None, out=None, compare=False):
+    """The values of :func:`operator_data`'s matrix in the stencil format: ``(n * m,)``, row ``i``'s coefficient
+    of code ``stencil_codes(d, offs)[a]`` at ``i m + a`` (zero where the row has no such neighbour).
+
+    Equal to ``StencilHierarchy``'s conversion of :func:`operator_data`'s CSR matrix (up to the sign of zero
+    entries).  ``rows`` (sorted flat indices) and ``row_controls`` (``(len(rows), d, d)``) replace the controls of
+    those rows (a correction at a few rows without a copy of all the controls).  ``out`` receives the values
+    (default a new array); with ``compare`` nothing is written and the rows whose values differ from ``out``'s are
+    counted.
+
+    Returns
+    -------
+    out : ndarray
+    differ : int
+        With ``compare``, the number of rows that differ from ``out``; else 0.
+    """
+    cells_a, n, (_, _, _, _, _, _, weights) = _layout(cells, offs)
+    d = cells_a.size
+    offs = np.asarray(offs, dtype=np.int64)
+    codes, cpos, first, centre = _stencil_tables(d, offs.tobytes(), offs.shape)
+    m = codes.size
+    if d not in (2, 3):
+        raise ValueError(f"the compiled assembly is for 2-D and 3-D grids, got {d} axes")
+    controls = np.ascontiguousarray(controls.reshape(n, d, d), dtype=np.float64)
+    if drift is not None:
+        if scheme not in _SCHEMES:
+            raise ValueError(f"scheme must be one of {', '.join(map(repr, _SCHEMES))}, got {scheme!r}")
+        drift = np.ascontiguousarray(drift.reshape(n, d), dtype=np.float64)
+    else:
+        drift = np.zeros((1, d))
+    if rows is None:
+        rows, row_controls = np.zeros(0, dtype=np.int64), np.zeros((0, d, d))
+    rows = np.ascontiguousarray(rows, dtype=np.int64)
+    row_controls = np.ascontiguousarray(row_controls, dtype=np.float64).reshape(rows.size, d, d)
+    inv_pair = np.array([1.0 / (hs[k] * hs[l]) for k in range(d) for l in range(k + 1, d)], dtype=np.float64)
+    hk2 = np.array([hs[k] ** 2 for k in range(d)], dtype=np.float64)
+    two_h = np.array([2 * hs[k] for k in range(d)], dtype=np.float64)
+    hs = np.array([hs[k] for k in range(d)], dtype=np.float64)
+    pin = -1 if pin is None else int(pin)
+    if out is None:
+        if compare:
+            raise ValueError("compare needs the values to compare with (out)")
+        out = np.empty(n * m)
+    if out.shape != (n * m,) or out.dtype != np.float64:
+        raise ValueError(f"out must be a float64 array of {n * m} values")
+    differ = _fill_stencil(cells_a, cpos, first, weights, m, centre, controls, rows, row_controls, drift,
+                           drift.shape[0] == n, _SCHEMES.index(scheme) if drift.shape[0] == n else 0, inv_pair, hk2,
+                           two_h, hs, float(shift), pin, out, bool(compare))
+    return out, int(differ)
+
+
 def warm_up() -> None:
     """Load (or compile, the first time on a machine) the kernels on tiny inputs (read-only int32 structure)."""
     from .stencils import offsets
@@ -439,3 +590,5 @@ def warm_up() -> None:
         A = np.broadcast_to(np.eye(d), (n, d, d))
         for drift in (None, np.zeros((n, d))):
             operator_data(cells, offsets(d), indptr, diagonal, A, np.ones(d), drift, "hybrid", 1.0, 0)
+            out, _ = stencil_data(cells, offsets(d), A, np.ones(d), drift, "hybrid", 1.0, 0, np.arange(1), A[:1])
+            stencil_data(cells, offsets(d), A, np.ones(d), drift, "central", 1.0, 0, out=out, compare=True)

@@ -55,18 +55,18 @@ def _cell_edges(P, nb, G):
 
 @njit(**_JIT)
 def _corner_det(G, sg, c):
-    """Determinant of the edges at corner ``c`` oriented along +x_k (rows: axes, columns: coordinates)."""
-    d = G.shape[2]
-    if d == 2:
+    """Determinant of the edges at corner ``c`` oriented along +x_k (rows: axes, columns: coordinates).
+
+    No array is allocated (an allocation here kept numba from inlining it: 4x the cost of the whole cell)."""
+    if G.shape[2] == 2:
         a0, a1 = G[0, c, 0] * sg[c, 0], G[0, c, 1] * sg[c, 0]
         b0, b1 = G[1, c, 0] * sg[c, 1], G[1, c, 1] * sg[c, 1]
         return a0 * b1 - a1 * b0
-    e = np.empty((3, 3))
-    for k in range(3):
-        for j in range(3):
-            e[k, j] = G[k, c, j] * sg[c, k]
-    return (e[0, 0] * (e[1, 1] * e[2, 2] - e[1, 2] * e[2, 1]) - e[0, 1] * (e[1, 0] * e[2, 2] - e[1, 2] * e[2, 0])
-            + e[0, 2] * (e[1, 0] * e[2, 1] - e[1, 1] * e[2, 0]))
+    e00, e01, e02 = G[0, c, 0] * sg[c, 0], G[0, c, 1] * sg[c, 0], G[0, c, 2] * sg[c, 0]
+    e10, e11, e12 = G[1, c, 0] * sg[c, 1], G[1, c, 1] * sg[c, 1], G[1, c, 2] * sg[c, 1]
+    e20, e21, e22 = G[2, c, 0] * sg[c, 2], G[2, c, 1] * sg[c, 2], G[2, c, 2] * sg[c, 2]
+    return (e00 * (e11 * e22 - e12 * e21) - e01 * (e10 * e22 - e12 * e20)
+            + e02 * (e10 * e21 - e11 * e20))
 
 
 @njit(**_JIT)
@@ -237,10 +237,155 @@ def _scaled_edges(P, nb, h, G):
                 G[k, c, j] = (P[nb[c, k], j] - P[c, j]) / h[k]
 
 
+#: below this many cells the 2-D kernels run serial (a parallel region's start costs more than it saves there,
+#: and far more while another process holds a core; the same threshold as :data:`mkgrid._evaluate.SERIAL_BELOW`)
+SERIAL_BELOW = 40_000
+
+
+@njit(**_JIT)
+def _corner_2d(ax, ay, bx, by, s, orientation, out, c):
+    """Corner ``c`` of a quad with edges ``a`` (along axis 0) and ``b`` (axis 1) from it, ``s = (1-2c_0)(1-2c_1)``:
+    ``out[c] = (det, angle)`` -- the references' arithmetic (``E_k = (1-2c_k) G_k`` flips signs exactly, so the
+    determinant is ``s`` times the edges' cross product, and the angle's ``|cross|`` is that product's modulus)."""
+    cross = ax * by - ay * bx
+    det = s * cross * orientation
+    theta = math.atan2(abs(cross), ax * bx + ay * by) * _DEG
+    out[c, 0] = det
+    out[c, 1] = 360.0 - theta if det < 0 else theta
+
+
+@njit(**_JIT)
+def _quality_rows_2d(v, orientation, i0, i1, tmin, tmax, inverted, aspect):
+    """Rows ``i0 .. i1 - 1`` of :func:`grid_quality_2d`, each cell's corners and edges in registers."""
+    n1 = v.shape[1] - 1
+    out = np.empty((4, 2))
+    for i in range(i0, i1):
+        for j in range(n1):
+            x0, y0 = v[i, j, 0], v[i, j, 1]
+            x1, y1 = v[i + 1, j, 0], v[i + 1, j, 1]
+            x2, y2 = v[i + 1, j + 1, 0], v[i + 1, j + 1, 1]
+            x3, y3 = v[i, j + 1, 0], v[i, j + 1, 1]
+            # VTK corners (0,0), (1,0), (1,1), (0,1): the edges to the neighbour along axis 0, then axis 1
+            _corner_2d(x1 - x0, y1 - y0, x3 - x0, y3 - y0, 1.0, orientation, out, 0)
+            _corner_2d(x0 - x1, y0 - y1, x2 - x1, y2 - y1, -1.0, orientation, out, 1)
+            _corner_2d(x3 - x2, y3 - y2, x1 - x2, y1 - y2, 1.0, orientation, out, 2)
+            _corner_2d(x2 - x3, y2 - y3, x0 - x3, y0 - y3, -1.0, orientation, out, 3)
+            lo, hi, bad = out[0, 1], out[0, 1], out[0, 0] <= 0
+            for c in range(1, 4):
+                lo = min(lo, out[c, 1])
+                hi = max(hi, out[c, 1])
+                bad = bad or out[c, 0] <= 0
+            tmin[i, j], tmax[i, j], inverted[i, j] = lo, hi, bad
+            # the 4 edges from their lower ends: axis 0 from corners 0 and 3, axis 1 from corners 0 and 1
+            e0 = math.sqrt((x1 - x0) ** 2 + (y1 - y0) ** 2)
+            e1 = math.sqrt((x2 - x3) ** 2 + (y2 - y3) ** 2)
+            e2 = math.sqrt((x3 - x0) ** 2 + (y3 - y0) ** 2)
+            e3 = math.sqrt((x2 - x1) ** 2 + (y2 - y1) ** 2)
+            aspect[i, j] = max(max(e0, e1), max(e2, e3)) / min(min(e0, e1), min(e2, e3))
+
+
+@njit(**_JIT)
+def _quality_serial_2d(v, orientation):
+    n0, n1 = v.shape[0] - 1, v.shape[1] - 1
+    tmin, tmax, aspect = np.empty((n0, n1)), np.empty((n0, n1)), np.empty((n0, n1))
+    inverted = np.empty((n0, n1), dtype=np.bool_)
+    _quality_rows_2d(v, orientation, 0, n0, tmin, tmax, inverted, aspect)
+    return tmin, tmax, inverted, aspect
+
+
+@njit(parallel=True, **_JIT)
+def _quality_parallel_2d(v, orientation):
+    n0, n1 = v.shape[0] - 1, v.shape[1] - 1
+    tmin, tmax, aspect = np.empty((n0, n1)), np.empty((n0, n1)), np.empty((n0, n1))
+    inverted = np.empty((n0, n1), dtype=np.bool_)
+    for i in prange(n0):
+        _quality_rows_2d(v, orientation, i, i + 1, tmin, tmax, inverted, aspect)
+    return tmin, tmax, inverted, aspect
+
+
+@njit(**_JIT)
+def diagnose_2d(v, h, lower, upper):
+    """One pass over the cells of a 2-D grid: ``(J, corners, centres)`` -- per cell the edge-mean Jacobian
+    determinant (:func:`mkgrid.diagnostics.cell_jacobian`), the smallest corner Jacobian
+    (:func:`mkgrid.diagnostics.corner_jacobians`) and the mean of its vertices clipped to the box
+    (:func:`mkgrid.diagnostics.cell_centres`) -- with the references' arithmetic."""
+    n0, n1 = v.shape[0] - 1, v.shape[1] - 1
+    J, corners = np.empty((n0, n1)), np.empty((n0, n1))
+    centres = np.empty((n0, n1, 2))
+    h0, h1 = h[0], h[1]
+    for i in range(n0):
+        for j in range(n1):
+            x0, y0 = v[i, j, 0], v[i, j, 1]
+            x1, y1 = v[i + 1, j, 0], v[i + 1, j, 1]
+            x2, y2 = v[i + 1, j + 1, 0], v[i + 1, j + 1, 1]
+            x3, y3 = v[i, j + 1, 0], v[i, j + 1, 1]
+            # _edge_mean: the difference along b, then the mean over the other axis; J[a, b] = mean_b[a] / h_b
+            j00 = 0.5 * ((x1 - x0) + (x2 - x3)) / h0
+            j10 = 0.5 * ((y1 - y0) + (y2 - y3)) / h0
+            j01 = 0.5 * ((x3 - x0) + (x2 - x1)) / h1
+            j11 = 0.5 * ((y3 - y0) + (y2 - y1)) / h1
+            J[i, j] = j00 * j11 - j01 * j10
+            # corner_jacobians: at corner c the edges e_k = (1 - 2c_k)(x'_{c+e_k} - x'_c) / h_k, det [e_0 e_1]
+            best = _det2((x1 - x0) / h0, (y1 - y0) / h0, (x3 - x0) / h1, (y3 - y0) / h1)
+            best = min(best, _det2((x2 - x3) / h0, (y2 - y3) / h0, -((x0 - x3) / h1), -((y0 - y3) / h1)))
+            best = min(best, _det2(-((x0 - x1) / h0), -((y0 - y1) / h0), (x2 - x1) / h1, (y2 - y1) / h1))
+            best = min(best, _det2(-((x3 - x2) / h0), -((y3 - y2) / h0), -((x1 - x2) / h1), -((y1 - y2) / h1)))
+            corners[i, j] = best
+            # cell_centres sums the corners in product order (0,0), (0,1), (1,0), (1,1)
+            cx = (((x0 + x3) + x1) + x2) / 4.0
+            cy = (((y0 + y3) + y1) + y2) / 4.0
+            centres[i, j, 0] = min(max(cx, lower[0]), upper[0])
+            centres[i, j, 1] = min(max(cy, lower[1]), upper[1])
+    return J, corners, centres
+
+
+@njit(**_JIT)
+def _det2(a0, a1, b0, b1):
+    """det of the matrix with columns ``a``, ``b`` as :func:`mkgrid.controls._det` forms it (rows: coordinates)."""
+    return a0 * b1 - b0 * a1
+
+
+@njit(**_JIT)
+def count_outside(points, low, high):
+    """How many rows of ``points`` (``(n, d)``) have a coordinate outside ``[low, high]`` or not finite, as
+    :func:`mkgrid.diagnostics.outside_vertices` counts them."""
+    count = 0
+    for i in range(points.shape[0]):
+        for k in range(points.shape[1]):
+            x = points[i, k]
+            if not (x >= low[k] and x <= high[k]):
+                count += 1
+                break
+    return count
+
+
+@njit(**_JIT)
+def count_nonmonotone(controls, scale2, scaled, rtol):
+    """How many of the ``(n, d, d)`` controls select a stencil that is not monotone: as
+    ``mkgrid.stencils.monotone_violations(controls, rtol, h).sum()`` counts them, ``scale2`` the outer product of
+    the axis scales that it divides by where ``scaled`` (unequal cells)."""
+    n, d = controls.shape[0], controls.shape[1]
+    count = 0
+    for i in range(n):
+        for k in range(d):
+            diag = controls[i, k, k] / scale2[k, k] if scaled else controls[i, k, k]
+            total = 0.0
+            for m in range(d):
+                a = controls[i, k, m] / scale2[k, m] if scaled else controls[i, k, m]
+                total += abs(a)
+            if diag < (total - abs(diag)) - rtol:
+                count += 1
+                break
+    return count
+
+
 def grid_quality_arrays(v: np.ndarray, orientation: float = 1.0):
     """``(tmin, tmax, inverted, aspect)`` per cell of a vertex array ``(N_1+1, ..., N_d+1, d)``."""
     v = np.ascontiguousarray(v, dtype=float)
-    return (grid_quality_2d if v.shape[-1] == 2 else grid_quality_3d)(v, float(orientation))
+    if v.shape[-1] == 2:
+        cells = (v.shape[0] - 1) * (v.shape[1] - 1)
+        return (_quality_serial_2d if cells < SERIAL_BELOW else _quality_parallel_2d)(v, float(orientation))
+    return grid_quality_3d(v, float(orientation))
 
 
 def min_corner_jacobian(v: np.ndarray, h) -> np.ndarray:
@@ -256,3 +401,9 @@ def warm_up() -> None:
         v = np.stack(np.meshgrid(*([np.array([0.0, 1.0])] * d), indexing="ij"), axis=-1)
         grid_quality_arrays(v)
         min_corner_jacobian(v, np.ones(d))
+    v = np.ascontiguousarray(v[..., :2][:, :, 0])  # a one-cell 2-D grid
+    _quality_parallel_2d(v, 1.0)
+    diagnose_2d(v, np.ones(2), np.zeros(2), np.ones(2))
+    count_outside(v.reshape(-1, 2), np.zeros(2), np.ones(2))
+    for d in (2, 3):
+        count_nonmonotone(np.broadcast_to(np.eye(d), (2, d, d)).copy(), np.ones((d, d)), True, 1e-10)

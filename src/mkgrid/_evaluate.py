@@ -37,12 +37,12 @@ from itertools import product
 
 import numba
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from ._kernels import _vertex, _vertex_2d
 
 __all__ = ["differences", "controls", "screen", "monotone_sum", "gauss_points", "inside", "blend", "drift",
-           "single_threaded", "SERIAL_BELOW", "warm_up"]
+           "monotone_rows", "single_threaded", "SERIAL_BELOW", "warm_up"]
 
 #: grids with fewer vertices than this run the serial kernels (Problem.evaluate) and their solves on one thread
 SERIAL_BELOW = 40_000
@@ -152,28 +152,34 @@ def differences(v: np.ndarray, coordinates, constants):
     return (vertices, diag, cp, cm) if ok else None
 
 
-@njit(**_JIT)
-def _controls_2d(diag, cp, cm, f, sign_tol, value, controls, hess, constrained, source):
+@njit(**_JIT, inline="always")
+def _controls_2d_rows(diag, cp, cm, f, sign_tol, value, controls, hess, constrained, source, lo, hi, keep):
     # the closed form of _kernels.optimal_controls_2d, one vertex after the other, and the source term
-    for i in range(f.shape[0]):
+    H = np.zeros((2, 2))
+    for i in range(lo, hi):
+        Hi = hess[i] if keep else H
         value[i], constrained[i] = _vertex_2d(diag[i, 0], diag[i, 1], cp[i, 0], cm[i, 0], f[i], sign_tol,
-                                              controls[i], hess[i])
+                                              controls[i], Hi)
         a11, a22, a12 = controls[i, 0, 0], controls[i, 1, 1], controls[i, 0, 1]
         det = (a11 * a22 - a12 * a12) * f[i]
         source[i] = 2 * np.sqrt(det if det > 0.0 else 0.0)
 
 
-@njit(**_JIT)
-def _controls_3d(diag, cp, cm, f, sign_tol, combos, faces, value, controls, hess, constrained, source):
+@njit(**_JIT, inline="always")
+def _controls_3d_rows(diag, cp, cm, f, sign_tol, combos, faces, value, controls, hess, constrained, source, lo, hi,
+                      keep):
     A = np.empty((3, 3))
     H = np.empty((3, 3))
     mus = np.empty(8)
     oks = np.empty(8, dtype=np.bool_)
-    for i in range(f.shape[0]):
+    Hs = np.empty((3, 3))
+    scratch = np.empty((3, 3))
+    for i in range(lo, hi):
         controls[i, :, :] = 0.0
-        hess[i, :, :] = 0.0
+        Hi = hess[i] if keep else Hs
+        Hi[:, :] = 0.0
         value[i], constrained[i] = _vertex(diag[i], cp[i], cm[i], f[i], sign_tol, combos, faces, A, H,
-                                           controls[i], hess[i], mus, oks)
+                                           controls[i], Hi, mus, oks, scratch)
         M = controls[i]
         det = (M[0, 0] * (M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1])
                - M[0, 1] * (M[1, 0] * M[2, 2] - M[1, 2] * M[2, 0])
@@ -181,12 +187,49 @@ def _controls_3d(diag, cp, cm, f, sign_tol, combos, faces, value, controls, hess
         source[i] = 3 * (det if det > 0.0 else 0.0) ** (1.0 / 3.0)
 
 
+@njit(**_JIT)
+def _controls_2d(diag, cp, cm, f, sign_tol, value, controls, hess, constrained, source, keep):
+    _controls_2d_rows(diag, cp, cm, f, sign_tol, value, controls, hess, constrained, source, 0, f.shape[0], keep)
+
+
+@njit(**_JIT)
+def _controls_3d(diag, cp, cm, f, sign_tol, combos, faces, value, controls, hess, constrained, source, keep):
+    _controls_3d_rows(diag, cp, cm, f, sign_tol, combos, faces, value, controls, hess, constrained, source, 0,
+                      f.shape[0], keep)
+
+
+#: vertices per task of the parallel controls (the chunk of :func:`mkgrid._kernels.optimal_controls_3d`)
+_CONTROLS_CHUNK = 4096
+
+
+@njit(**_JIT, parallel=True)
+def _controls_2d_par(diag, cp, cm, f, sign_tol, value, controls, hess, constrained, source, keep):
+    n = f.shape[0]
+    for blk in prange((n + _CONTROLS_CHUNK - 1) // _CONTROLS_CHUNK):
+        _controls_2d_rows(diag, cp, cm, f, sign_tol, value, controls, hess, constrained, source,
+                          blk * _CONTROLS_CHUNK, min(n, (blk + 1) * _CONTROLS_CHUNK), keep)
+
+
+@njit(**_JIT, parallel=True)
+def _controls_3d_par(diag, cp, cm, f, sign_tol, combos, faces, value, controls, hess, constrained, source, keep):
+    n = f.shape[0]
+    for blk in prange((n + _CONTROLS_CHUNK - 1) // _CONTROLS_CHUNK):
+        _controls_3d_rows(diag, cp, cm, f, sign_tol, combos, faces, value, controls, hess, constrained, source,
+                          blk * _CONTROLS_CHUNK, min(n, (blk + 1) * _CONTROLS_CHUNK), keep)
+
+
 _COMBOS = np.array(list(product((1, -1), repeat=3)), dtype=np.int64)
 _FACES = np.array([sg for sg in product((1, -1, 0), repeat=3) if 0 in sg], dtype=np.int64)
 
 
-def controls(diag: np.ndarray, cp: np.ndarray, cm: np.ndarray, f: np.ndarray, sign_tol: float = 1e-12):
-    """:func:`mkgrid.controls.optimal_controls` (a :class:`~mkgrid.controls.ControlField`), serial."""
+def controls(diag: np.ndarray, cp: np.ndarray, cm: np.ndarray, f: np.ndarray, sign_tol: float = 1e-12, *,
+             hessian: bool = True, parallel: bool = False):
+    """:func:`mkgrid.controls.optimal_controls` (a :class:`~mkgrid.controls.ControlField`), one vertex at a time.
+
+    ``hessian=False`` leaves the field's ``hessian`` ``None`` (nothing in a solve reads it; in 3-D it would hold 72
+    bytes per vertex, per evaluation); ``parallel`` splits the vertices over numba's threads in chunks (each vertex
+    is independent: the same values as serial).
+    """
     from .controls import ControlField
 
     shape = f.shape
@@ -195,13 +238,16 @@ def controls(diag: np.ndarray, cp: np.ndarray, cm: np.ndarray, f: np.ndarray, si
     args = [np.ascontiguousarray(a.reshape(n, a.shape[-1])) for a in (diag, cp, cm)]
     args.append(np.ascontiguousarray(f.reshape(n), dtype=float))
     value, source = np.empty(n), np.empty(n)
-    A, H = np.empty((n, d, d)), np.empty((n, d, d))
+    A = np.empty((n, d, d))
+    H = np.empty((n, d, d)) if hessian else np.empty((1, d, d))
     constrained = np.empty(n, dtype=np.bool_)
     if d == 2:
-        _controls_2d(*args, float(sign_tol), value, A, H, constrained, source)
+        (_controls_2d_par if parallel else _controls_2d)(*args, float(sign_tol), value, A, H, constrained, source,
+                                                         hessian)
     else:
-        _controls_3d(*args, float(sign_tol), _COMBOS, _FACES, value, A, H, constrained, source)
-    return ControlField(value.reshape(shape), A.reshape(shape + (d, d)), H.reshape(shape + (d, d)),
+        (_controls_3d_par if parallel else _controls_3d)(*args, float(sign_tol), _COMBOS, _FACES, value, A, H,
+                                                         constrained, source, hessian)
+    return ControlField(value.reshape(shape), A.reshape(shape + (d, d)), H.reshape(shape + (d, d)) if hessian else None,
                         source.reshape(shape), constrained.reshape(shape))
 
 
@@ -283,7 +329,7 @@ def screen(rho: np.ndarray, delta0: float, face_delta0: float, steepness: float,
 
 
 @njit(**_JIT)
-def _monotone_sum(A, where, c, scale2, scaled, rtol, out):
+def _monotone_sum(A, where, c, scale2, scaled, rtol, out, dest):
     d = A.shape[-1]
     trial = np.empty((d, d))
     for r in range(where.size):
@@ -308,7 +354,7 @@ def _monotone_sum(A, where, c, scale2, scaled, rtol, out):
             if ok:
                 for k in range(d):
                     for l in range(d):
-                        out[row, k, l] = trial[k, l]
+                        out[dest[r], k, l] = trial[k, l]
                 break
 
 
@@ -321,13 +367,41 @@ def monotone_sum(A: np.ndarray, where: np.ndarray, c: np.ndarray, scale2: np.nda
     d = A.shape[-1]
     flat = np.ascontiguousarray(A.reshape(-1, d, d))
     out = flat.copy()
-    _monotone_sum(flat, np.ascontiguousarray(where, dtype=np.int64), np.ascontiguousarray(c, dtype=float),
-                  np.ascontiguousarray(scale2, dtype=float), bool(scaled), float(rtol), out)
+    where = np.ascontiguousarray(where, dtype=np.int64)
+    _monotone_sum(flat, where, np.ascontiguousarray(c, dtype=float), np.ascontiguousarray(scale2, dtype=float),
+                  bool(scaled), float(rtol), out, where)
     return out.reshape(A.shape)
 
 
+def monotone_rows(A: np.ndarray, where: np.ndarray, c: np.ndarray, scale2: np.ndarray, scaled: bool,
+                  rtol: float = 1e-10) -> np.ndarray:
+    """:func:`monotone_sum` at the rows ``where`` only, shaped ``(len(where), d, d)``: ``monotone_sum(A, ...)``
+    equals ``A`` with these rows put in.  Why: the rest of ``A`` is unchanged, and a whole copy would cost 72
+    bytes per vertex in 3-D for the few rows that change."""
+    d = A.shape[-1]
+    flat = np.ascontiguousarray(A.reshape(-1, d, d))
+    where = np.ascontiguousarray(where, dtype=np.int64)
+    out = flat[where]
+    _monotone_sum(flat, where, np.ascontiguousarray(c, dtype=float), np.ascontiguousarray(scale2, dtype=float),
+                  bool(scaled), float(rtol), out, np.arange(where.size, dtype=np.int64))
+    return out
+
+
+@njit(**_JIT, inline="always")
+def _node(table, shape, i, q, l):
+    """Node coordinate ``l`` of Gauss point ``q`` (``product(range(2), repeat=d)`` order) of flat vertex ``i``: the
+    per-axis node table ``(d, max cells + 1, 2)`` of :func:`mkgrid.averaging._node_tables`, read at the vertex's
+    index along axis ``l``.  Why not a table per vertex: it would hold ``2**d * d`` floats per vertex (192 bytes in
+    3-D) for the few screened vertices that read it."""
+    d = shape.size
+    stride = 1
+    for k in range(d - 1, l, -1):
+        stride *= shape[k]
+    return table[l, (i // stride) % shape[l], (q >> (d - 1 - l)) & 1]
+
+
 @njit(**_JIT)
-def _gauss_points(vertices, diag, cp, cm, rows, table, h, points, hessians):
+def _gauss_points(vertices, diag, cp, cm, rows, table, shape, h, points, hessians):
     d = vertices.shape[1]
     for r in range(rows.size):
         i = rows[r]
@@ -338,11 +412,11 @@ def _gauss_points(vertices, diag, cp, cm, rows, table, h, points, hessians):
             for l in range(k + 1, d):
                 hessians[r, k, l] = hessians[r, l, k] = 0.5 * (cp[i, p] + cm[i, p])
                 p += 1
-        for q in range(table.shape[0]):
+        for q in range(2**d):
             for k in range(d):
-                off = h[0] * hessians[r, k, 0] * table[q, i, 0]
+                off = h[0] * hessians[r, k, 0] * _node(table, shape, i, q, 0)
                 for l in range(1, d):
-                    off = off + h[l] * hessians[r, k, l] * table[q, i, l]
+                    off = off + h[l] * hessians[r, k, l] * _node(table, shape, i, q, l)
                 points[q, r, k] = vertices[i, k] + off
 
 
@@ -352,14 +426,16 @@ def gauss_points(vertices: np.ndarray, diag: np.ndarray, cp: np.ndarray, cm: np.
     their central Hessians ``(m, d, d)``: what :func:`mkgrid.averaging.central_hessian` and the offsets of
     :class:`mkgrid.averaging.DualCellAverage` compute with NumPy, by the same operations.
 
-    ``table`` holds every vertex's node coordinates per Gauss point, ``(2**d, n, d)``.
+    ``vertices`` is shaped ``grid.shape + (d,)``; ``table`` holds per axis the two nodes of every index along it,
+    ``(d, max cells + 1, 2)`` (:func:`mkgrid.averaging._node_tables`).
     """
     d = vertices.shape[-1]
+    shape = np.array(vertices.shape[:-1], dtype=np.int64)
     flat = [np.ascontiguousarray(a.reshape(-1, a.shape[-1])) for a in (vertices, diag, cp, cm)]
-    points = np.empty((table.shape[0], rows.size, d))
+    points = np.empty((2**d, rows.size, d))
     hessians = np.empty((rows.size, d, d))
-    _gauss_points(*flat, np.ascontiguousarray(rows, dtype=np.int64), table, np.asarray(h, dtype=float), points,
-                  hessians)
+    _gauss_points(*flat, np.ascontiguousarray(rows, dtype=np.int64), table, shape, np.asarray(h, dtype=float),
+                  points, hessians)
     return points, hessians
 
 
@@ -419,9 +495,9 @@ def blend(rho: np.ndarray, screened: np.ndarray, delta0: np.ndarray, values: np.
 
 
 @njit(**_JIT)
-def _drift(grad, weight, screened, a_c, a_m, use, table, h, normal, beta, C):
+def _drift(grad, weight, screened, a_c, a_m, use, table, shape, h, normal, beta, C):
     n, d = weight.shape[0], grad.shape[1]
-    q = table.shape[0]
+    q = 2**d
     mu = use.size
     for i in range(n):
         for k in range(d):
@@ -441,9 +517,9 @@ def _drift(grad, weight, screened, a_c, a_m, use, table, h, normal, beta, C):
                 g_mean = g_mean + grad[n + j * mu + u, k]
             beta[i, k] = beta[i, k] + a_m[r] * g_mean / q
             for l in range(d):
-                s = grad[n + u, k] * (h[l] * table[0, i, l])
+                s = grad[n + u, k] * (h[l] * _node(table, shape, i, 0, l))
                 for j in range(1, q):
-                    s = s + grad[n + j * mu + u, k] * (h[l] * table[j, i, l])
+                    s = s + grad[n + j * mu + u, k] * (h[l] * _node(table, shape, i, j, l))
                 dH[k, l] = a_m[r] * s / q
         w = weight[i] * 0.5
         for k in range(d):
@@ -463,15 +539,17 @@ def drift(grad: np.ndarray, weight: np.ndarray, screened: np.ndarray, weights, u
 
     ``grad`` holds :math:`\nabla\rho'` at the ``n`` vertices and then at the Gauss points of the screened rows
     ``use`` (``(2**d, len(use))``, Gauss point major); ``weights`` are ``(a_c, a_m)`` of :func:`blend`,
-    ``weight`` :math:`s/(d\bar\rho)` per vertex, ``normal`` the per-axis face flags of the vertices.
+    ``weight`` :math:`s/(d\bar\rho)` per vertex (shaped as the grid), ``normal`` the per-axis face flags of the
+    vertices, ``table`` the per-axis nodes of :func:`gauss_points`.
     """
     n = weight.size
+    shape = np.array(weight.shape, dtype=np.int64)
     d = grad.shape[-1]
     beta = np.empty((n, d))
     C = np.zeros((screened.size, d, d))
     a_c, a_m = weights
     _drift(np.ascontiguousarray(grad), np.ascontiguousarray(weight.reshape(-1)), screened, a_c, a_m,
-           np.ascontiguousarray(use, dtype=np.int64), table, np.asarray(h, dtype=float), normal, beta, C)
+           np.ascontiguousarray(use, dtype=np.int64), table, shape, np.asarray(h, dtype=float), normal, beta, C)
     return beta, C
 
 
@@ -497,13 +575,21 @@ def warm_up() -> None:
         coords = [np.linspace(0.0, 1.0, 3)] * d
         _, diag, cp, cm = differences(v, coords, spacing_constants(np.full(d, 0.5)))
         field = controls(diag, cp, cm, np.ones(v.shape))
-        screen(np.ones(v.shape), 0.3, 0.05, 0.05, 0.08)
+        jump = np.ones(v.shape)
+        jump.flat[0] = 1e3  # a screened vertex: the neighbour growth (_grow) runs too
+        for rho in (np.ones(v.shape), jump):
+            screen(rho, 0.3, 0.05, 0.05, 0.08)
         A = field.controls.reshape(-1, d, d)
         monotone_sum(A, np.arange(2), A[:2], np.ones((d, d)), True)
+        monotone_rows(A, np.arange(2), A[:2], np.ones((d, d)), True)
         inside(np.zeros((2, d)), np.zeros(d), np.ones(d))
         rows = np.arange(2)
         averaged, centre, mean, weights = blend(np.ones(v.shape), rows, np.full(2, 0.3), np.ones((2**d, 2)))
-        drift(np.zeros((v.size + 2**d, d)), np.ones(v.size), rows, weights, rows[:1], np.zeros((2**d, v.size, d)),
-              np.full(d, 0.5), np.zeros((v.size, d), dtype=np.bool_))
-        gauss_points(v[..., None] + np.zeros(d), diag, cp, cm, np.arange(2), np.zeros((2**d, v.size, d)),
-                     np.full(d, 0.5))
+        frozen = np.full(d, 0.5)
+        frozen.flags.writeable = False  # Grid.spacing is read-only: numba compiles that variant apart
+        for h in (np.full(d, 0.5), frozen):
+            drift(np.zeros((v.size + 2**d, d)), np.ones(v.shape), rows, weights, rows[:1], np.zeros((d, 3, 2)), h,
+                  np.zeros((v.size, d), dtype=np.bool_))
+            gauss_points(v[..., None] + np.zeros(d), diag, cp, cm, np.arange(2), np.zeros((d, 3, 2)), h)
+        for parallel in (False, True):
+            controls(diag, cp, cm, np.ones(v.shape), hessian=False, parallel=parallel)

@@ -63,7 +63,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numba import njit, prange
 
-__all__ = ["CompiledVCycle", "StencilHierarchy", "StencilVCycle", "warm_up"]
+__all__ = ["CompiledVCycle", "StencilHierarchy", "StencilMatrix", "StencilVCycle", "hierarchy_size", "warm_up"]
 
 # Layout of the hierarchy.  The finest level's CSR arrays are passed as they are (the largest: copying them would
 # cost memory and set-up time); the smaller ones are packed: their index arrays concatenated into one int64 array
@@ -1443,6 +1443,63 @@ def _call(parallel: bool, kernel, *args):
         numba.set_num_threads(before)
 
 
+def _address(a: np.ndarray) -> int:
+    return a.__array_interface__["data"][0]
+
+
+def _hierarchy_layout(cells, sequence, codes):
+    """Shapes, halved axes, codes, sizes, code counts, offsets and paddings of every level, and where each level's
+    values and offsets start (``vst``, ``ost``): the layout of :class:`StencilHierarchy` for a finest ``codes``."""
+    shape = _shape3(c + 1 for c in cells)
+    d = len(cells)
+    shapes, halved, level_codes = [shape], [], [np.asarray(codes, dtype=np.int64)]
+    for coarse, axes in sequence:
+        h = np.zeros(3, dtype=np.int64)
+        h[[3 - d + a for a in axes]] = 1
+        halved.append(h)
+        shapes.append(_shape3(c + 1 for c in coarse))
+        level_codes.append(_codes_for(shapes[-1]))
+    halved.append(np.zeros(3, dtype=np.int64))
+    sizes = [int(np.prod(s)) for s in shapes]
+    ms = [c.size for c in level_codes]
+    offs = [_offsets(c, s) for c, s in zip(level_codes, shapes, strict=True)]
+    pads = [int(np.abs(o).max()) for o in offs]
+    vst = np.concatenate([[0], np.cumsum([s * m for s, m in zip(sizes, ms, strict=True)])])
+    ost = np.concatenate([[0], np.cumsum(ms)])
+    return shapes, halved, level_codes, sizes, ms, offs, pads, vst, ost
+
+
+def hierarchy_size(cells, sequence, codes) -> int:
+    """The number of values of a :class:`StencilHierarchy` whose finest level has ``codes`` (all levels)."""
+    return int(_hierarchy_layout(tuple(int(c) for c in cells), sequence, codes)[-2][-1])
+
+
+class StencilMatrix:
+    """A matrix on the vertex grid in the stencil format of :class:`StencilHierarchy`: row ``i``'s coefficient of
+    code ``codes[a]`` at ``values[i m + a]`` (:func:`mkgrid._assembly.stencil_data` assembles it).
+
+    ``buffer``, where given, is an array of a hierarchy's size whose start ``values`` is: a hierarchy built from
+    the matrix then takes the buffer over (the matrix becomes its finest level; no copy).
+    """
+
+    def __init__(self, values: np.ndarray, codes, n: int, buffer: np.ndarray | None = None):
+        self.values = values
+        self.codes = np.asarray(codes, dtype=np.int64)
+        self.n = int(n)
+        self.buffer = buffer
+        if values.shape != (self.n * self.codes.size,):
+            raise ValueError(f"{values.shape} values for {self.n} rows of {self.codes.size} codes")
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.n, self.n
+
+    def shares(self, other: StencilMatrix | None) -> bool:
+        """Whether both are the same values (the same memory)."""
+        return other is not None and _address(self.values) == _address(other.values) and \
+            self.values.size == other.values.size
+
+
 class StencilHierarchy:
     r"""Geometric multigrid hierarchy in the stencil format, its V-cycle and BiCGSTAB, all compiled.
 
@@ -1485,77 +1542,64 @@ class StencilHierarchy:
                  recycle: StencilHierarchy | None = None):
         if smoother not in ("multicolour", "lexicographic"):
             raise ValueError(f"smoother must be 'multicolour' or 'lexicographic', got {smoother!r}")
-        A = _as_csr(A)
         cells = tuple(int(c) for c in cells)
         shape = _shape3(c + 1 for c in cells)
         n = int(np.prod(shape))
-        if A.shape != (n, n):
-            raise ValueError(f"a matrix of shape {A.shape} on a grid of {n} vertices")
         if any(s == 2 for s in shape):
             raise ValueError("an axis of two vertices: stencil offsets are ambiguous")
-        used = np.zeros(shape[0] * shape[1], dtype=np.int64)
-        indptr, indices = np.ascontiguousarray(A.indptr), np.ascontiguousarray(A.indices)
-        data = np.ascontiguousarray(A.data, dtype=np.float64)
-        shape_a = np.array(shape, dtype=np.int64)
-        pos = np.zeros(27, dtype=np.int64)
         par = (_threads() > 1) if parallel is None else bool(parallel)
         big = par and n >= PARALLEL_MIN_ROWS
-        if _call(big, csr_stencil_pass, indptr, indices, data, shape_a, pos, 1, data[:0], used, False):
-            raise ValueError("the matrix couples vertices that are no grid neighbours")
-        mask = int(np.bitwise_or.reduce(used))
-        codes = np.array([c for c in range(27) if mask >> c & 1], dtype=np.int64)
+        if isinstance(A, StencilMatrix):
+            if A.n != n:
+                raise ValueError(f"a stencil of {A.n} rows on a grid of {n} vertices")
+            codes = np.asarray(A.codes, dtype=np.int64)
+        else:
+            A = _as_csr(A)
+            if A.shape != (n, n):
+                raise ValueError(f"a matrix of shape {A.shape} on a grid of {n} vertices")
+            used = np.zeros(shape[0] * shape[1], dtype=np.int64)
+            indptr, indices = np.ascontiguousarray(A.indptr), np.ascontiguousarray(A.indices)
+            data = np.ascontiguousarray(A.data, dtype=np.float64)
+            shape_a = np.array(shape, dtype=np.int64)
+            pos = np.zeros(27, dtype=np.int64)
+            if _call(big, csr_stencil_pass, indptr, indices, data, shape_a, pos, 1, data[:0], used, False):
+                raise ValueError("the matrix couples vertices that are no grid neighbours")
+            mask = int(np.bitwise_or.reduce(used))
+            codes = np.array([c for c in range(27) if mask >> c & 1], dtype=np.int64)
         if _CENTRE not in codes:
             raise ValueError("the matrix has no diagonal")
-        d = len(cells)
-        shapes, halved, level_codes = [shape], [], [codes]
-        for coarse, axes in sequence:
-            h = np.zeros(3, dtype=np.int64)
-            h[[3 - d + a for a in axes]] = 1
-            halved.append(h)
-            shapes.append(_shape3(c + 1 for c in coarse))
-            level_codes.append(_codes_for(shapes[-1]))
-        halved.append(np.zeros(3, dtype=np.int64))
-        sizes = [int(np.prod(s)) for s in shapes]
-        ms = [c.size for c in level_codes]
-        offs = [_offsets(c, s) for c, s in zip(level_codes, shapes, strict=True)]
-        pads = [int(np.abs(o).max()) for o in offs]
-        vst = np.concatenate([[0], np.cumsum([s * m for s, m in zip(sizes, ms, strict=True)])])
-        ost = np.concatenate([[0], np.cumsum(ms)])
+        shapes, halved, level_codes, sizes, ms, offs, pads, vst, ost = _hierarchy_layout(cells, sequence, codes)
         vals, spares = None, []
-        if recycle is not None:  # the buffers of the hierarchy this one replaces, where nothing else uses them
-            for buf in [recycle._vals] + recycle._buffers:
-                # referenced by the list, the loop variable, getrefcount's argument and recycle: by nothing else
-                if vals is None and buf is not None and buf.size == vst[-1] and sys.getrefcount(buf) <= 4:
-                    vals = buf
-                elif buf is not None and buf is not recycle._vals:
-                    spares.append(buf)
-            if vals is not None and vals is recycle._vals:
-                recycle._vals = None  # that hierarchy cannot be applied any more (rather than with these values)
-        if vals is None:
-            vals = np.empty(int(vst[-1]))
-        pos[codes] = np.arange(codes.size)
-        _call(big, csr_stencil_pass, indptr, indices, data, shape_a, pos, ms[0], vals[:vst[1]], used, True)
-        for k in range(len(sequence)):
-            _call(par and sizes[k + 1] >= PARALLEL_MIN_ROWS, galerkin, vals[vst[k]:vst[k + 1]], ms[k], level_codes[k],
-                  np.array(shapes[k], dtype=np.int64), halved[k], np.array(shapes[k + 1], dtype=np.int64),
-                  vals[vst[k + 1]:vst[k + 2]])
+        if isinstance(A, StencilMatrix):
+            # the finest level is the matrix itself where it lies at the start of a buffer of the hierarchy's size
+            # (assembled there: no copy); else it is copied in
+            if A.buffer is not None and A.buffer.size == vst[-1] and A.values.size == vst[1] and \
+                    _address(A.values) == _address(A.buffer):
+                vals = A.buffer
+            else:
+                vals = np.empty(int(vst[-1]))
+                vals[:vst[1]] = A.values
+        else:
+            if recycle is not None:  # the buffers of the hierarchy this one replaces, where nothing else uses them
+                for buf in [recycle._vals] + recycle._buffers:
+                    # referenced by the list, the loop variable, getrefcount's argument and recycle: by nothing else
+                    if vals is None and buf is not None and buf.size == vst[-1] and sys.getrefcount(buf) <= 4:
+                        vals = buf
+                    elif buf is not None and buf is not recycle._vals:
+                        spares.append(buf)
+                if vals is not None and vals is recycle._vals:
+                    recycle._vals = None  # that hierarchy cannot be applied any more (rather than with these values)
+            if vals is None:
+                vals = np.empty(int(vst[-1]))
+            pos[codes] = np.arange(codes.size)
+            _call(big, csr_stencil_pass, indptr, indices, data, shape_a, pos, ms[0], vals[:vst[1]], used, True)
         self.parallel = par
         self._source = weakref.ref(A)  # to recognise it in :meth:`operator` (a reference would keep it alive)
         self._ws = None  # the workspace of :meth:`bicgstab`, kept between solves (see :func:`krylov_workspace`)
         self._buffers = spares[-2:]
         self._vals, self._codes, self._offs, self._shapes = vals, level_codes, offs, shapes
-        self._vst, self._ms, self._sizes = vst, ms, sizes
+        self._vst, self._ms, self._sizes, self._halved = vst, ms, sizes, halved
         L = len(sequence)
-        Ac = sp.csc_matrix(self.csr(L))
-        if np.any(np.diff(Ac.indptr) == 0):
-            raise ValueError("the coarsest matrix has an empty column")
-        lu = spla.splu(Ac)
-        Lf, Uf = lu.L.tocsc(), lu.U.tocsc()
-        pack = _Packer()
-        pack.add(Lf.indptr, Lf.indices, Lf.data)
-        pack.add(Uf.indptr, Uf.indices, Uf.data)
-        pack.add_permutations(lu.perm_r, lu.perm_c)
-        self._lu_ints, self._lu_reals, self._lu_table = pack.arrays()
         table = np.zeros((L + 1, _LCOLS), dtype=np.int64)
         at = 0
         for k in range(L + 1):
@@ -1575,6 +1619,41 @@ class StencilHierarchy:
         self._table = table
         self._kind = 0 if smoother == "multicolour" else 1
         self.smoother = smoother
+        self.rebuild_coarse()
+
+    def rebuild_coarse(self) -> None:
+        """The coarse levels (Galerkin products) and the coarsest LU from the finest level's values as they are now.
+
+        Why separately: the multigrid solver writes each new matrix into the finest level (no second copy, no older
+        generation kept); the coarse levels of an older matrix still precondition it, until they no longer do and
+        this rebuilds them in place.
+        """
+        vst, par, sizes, shapes = self._vst, self.parallel, self._sizes, self._shapes
+        for k in range(len(sizes) - 1):
+            _call(par and sizes[k + 1] >= PARALLEL_MIN_ROWS, galerkin, self._vals[vst[k]:vst[k + 1]], self._ms[k],
+                  self._codes[k], np.array(shapes[k], dtype=np.int64), self._halved[k],
+                  np.array(shapes[k + 1], dtype=np.int64), self._vals[vst[k + 1]:vst[k + 2]])
+        Ac = sp.csc_matrix(self.csr(len(sizes) - 1))
+        if np.any(np.diff(Ac.indptr) == 0):
+            raise ValueError("the coarsest matrix has an empty column")
+        lu = spla.splu(Ac)
+        Lf, Uf = lu.L.tocsc(), lu.U.tocsc()
+        pack = _Packer()
+        pack.add(Lf.indptr, Lf.indices, Lf.data)
+        pack.add(Uf.indptr, Uf.indices, Uf.data)
+        pack.add_permutations(lu.perm_r, lu.perm_c)
+        self._lu_ints, self._lu_reals, self._lu_table = pack.arrays()
+
+    @property
+    def finest(self) -> StencilMatrix:
+        """The finest level as a :class:`StencilMatrix` (a view: writing it changes this hierarchy's finest level)."""
+        return StencilMatrix(self._vals[:self._vst[1]], self._codes[0], self._sizes[0], buffer=self._vals)
+
+    def release(self) -> None:
+        """Drop the values, work spaces and spare buffers (the hierarchy cannot be applied afterwards)."""
+        self._vals = self._ws = None
+        self._buffers = []
+        self._lu_ints = self._lu_reals = None
 
     @property
     def levels(self) -> int:
@@ -1632,12 +1711,17 @@ class StencilHierarchy:
         iteration, and the stencil format streams 1.4x fewer bytes (measured 2x faster on two threads at 1025^2,
         where the CSR product is bound by memory bandwidth).
         """
-        A = _as_csr(A)
         n, m = self._sizes[0], self._ms[0]
+        var = int(self._table[0, _LVAR])
+        shape = self._shapes[0]
+        if isinstance(A, StencilMatrix):  # already in the format: no conversion, no copy
+            if A.n != n or not np.array_equal(A.codes, self._codes[0]):
+                raise ValueError("a stencil matrix of another grid or stencil than the hierarchy's")
+            empty = np.empty(0, dtype=np.int64)
+            return (1, empty, empty, np.empty(0), A.values, self._offs[0], m, var, shape[1], shape[2])
+        A = _as_csr(A)
         indptr, indices = np.ascontiguousarray(A.indptr), np.ascontiguousarray(A.indices)
         data = np.ascontiguousarray(A.data, dtype=np.float64)
-        shape = self._shapes[0]
-        var = int(self._table[0, _LVAR])
         if self._source() is A:
             vals = self._vals[:self._vst[1]]
         else:

@@ -176,22 +176,24 @@ def _gauss_sum(values: np.ndarray):
 
 @lru_cache(maxsize=16)
 def _node_tables(grid: Grid) -> tuple[list, np.ndarray]:
-    """Per axis the two Gauss nodes of every vertex's dual cell (half cells on the faces), and per Gauss point
-    (``product(range(2), repeat=d)``) every vertex's nodes, ``(2**d, n, d)``: once per grid."""
+    """Per axis the two Gauss nodes of every vertex's dual cell (half cells on the faces), as a list and packed
+    ``(d, max cells + 1, 2)`` for the compiled kernels: once per grid.
+
+    Why per axis, not per vertex: the nodes of a vertex are those of its indices along each axis, and a table per
+    vertex and Gauss point would hold 192 bytes per vertex in 3-D (cached per grid, every level of a nested
+    solve) for the few screened vertices that read it (:meth:`DualCellAverage._nodes` forms theirs)."""
     gauss = []
     for n in grid.cells:
         g = np.tile([-_T, _T], (n + 1, 1))
         g[0] = 0.25 + 0.5 * np.array([-_T, _T])
         g[-1] = -0.25 + 0.5 * np.array([-_T, _T])
+        g.setflags(write=False)
         gauss.append(g)
-    d = grid.dim
-    table = np.empty((2**d,) + grid.shape + (d,))
-    for j, q in enumerate(product(range(2), repeat=d)):
-        for k in range(d):
-            shape = [1] * d
-            shape[k] = grid.cells[k] + 1
-            table[j, ..., k] = gauss[k][:, q[k]].reshape(shape)
-    return gauss, table.reshape(2**d, -1, d)
+    table = np.zeros((grid.dim, max(grid.cells) + 1, 2))
+    for k, g in enumerate(gauss):
+        table[k, :g.shape[0]] = g
+    table.setflags(write=False)
+    return gauss, table
 
 
 @dataclass
@@ -322,7 +324,13 @@ class DualCellAverage:
     def _nodes(self, flat: np.ndarray) -> np.ndarray:
         """The node coordinates ``xi`` of the vertices with flat indices ``flat``, shaped ``(2**d, m, d)``
         (Gauss points in the order of ``product(range(2), repeat=d)``)."""
-        return self._table[:, flat]
+        d = self.grid.dim
+        idx = np.unravel_index(np.asarray(flat, dtype=np.int64), self.grid.shape)
+        out = np.empty((2**d, np.size(flat), d))
+        for j, q in enumerate(product(range(2), repeat=d)):
+            for k in range(d):
+                out[j, :, k] = self._gauss[k][idx[k], q[k]]
+        return out
 
     def __call__(self, vertices: np.ndarray, H) -> DualCellDensity:
         r"""The density of every vertex's dual cell at moved vertices ``vertices``.

@@ -143,6 +143,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--method", default="newton", metavar="NAME", help="newton (default), policy or thesis")
     s.add_argument("--tol", type=float, metavar="X", help="solver tolerance")
     s.add_argument("--maxiter", type=int, metavar="M", help="most iterations")
+    s.add_argument("--backend", default="serial", metavar="NAME",
+                   help="serial (default) or petsc: the distributed solve, run under mpiexec -n P (rank 0 prints and "
+                        "writes; needs pip install 'mkgrid[mpi]')")
     s.add_argument("--stopping", metavar="NAME", help="with --method thesis: tight (default) or thesis (the "
                    "norm and tolerance closest to the thesis's tables; docs/method.md)")
     s.add_argument("--out", type=Path, default=Path("mkgrid-out"), metavar="DIR",
@@ -339,7 +342,10 @@ def _print_summary(result, label: str, files: list) -> None:
 
 def _solve(args) -> int:
     from . import solve
+    from .distributed import check_backend
 
+    if check_backend(args.backend) == "petsc":  # a bad value: one line, exit 1
+        return _solve_distributed(args)
     density, label, dim = _density_of(args)
     options = {k: v for k, v in (("tol", args.tol), ("maxiter", args.maxiter), ("stopping", args.stopping))
                if v is not None}
@@ -360,6 +366,71 @@ def _solve(args) -> int:
         print(f"{PROG}: warning: not converged, status {result.status} (exit {result.exit_code}): "
               f"{' '.join(str(result.message).split())}", file=sys.stderr)
     return result.exit_code
+
+
+def _solve_distributed(args) -> int:
+    """``mkgrid solve --backend petsc`` on every rank: rank 0 checks ``--out``, prints and writes; every rank
+    returns the same exit code (the verdicts of rank 0's checks and writes are broadcast, so that no rank waits
+    in a collective another has left).  Errors print once, on rank 0."""
+    from . import solve
+    from .distributed import require_mpi
+
+    require_mpi()
+    from .distributed.petsc import comm_world
+
+    comm = comm_world()
+    root = comm.rank == 0
+    try:  # the same on every rank: a bad density or option fails everywhere at once
+        density, label, dim = _density_of(args)
+    except InputError:
+        if root:
+            raise
+        return 1
+    options = {k: v for k, v in (("tol", args.tol), ("maxiter", args.maxiter), ("stopping", args.stopping))
+               if v is not None}
+    created, error = [], None
+    if root:
+        try:
+            created = _prepare_out(args.out)
+            if args.mesh:
+                _check_mesh_paths(args.mesh)
+        except InputError as e:
+            error = str(e)
+    error = comm.bcast(error, root=0)
+    if error is not None:
+        if root:
+            raise InputError(error)
+        return 1
+    try:
+        result = solve(density, n=args.n, dim=dim, box=args.box, method=args.method, backend="petsc", **options)
+    except BaseException as e:
+        if root:
+            _remove_created(created)
+            raise
+        if isinstance(e, InputError):
+            return 1
+        raise
+    code, error, files = None, None, []
+    if root:
+        try:
+            _check_signals()
+            files = _write(result, args.out, plots=not args.no_plots)
+            files += _write_meshes(result, args.mesh, args.mesh_cells)
+            code = result.exit_code
+        except InputError as e:
+            _remove_created(created)
+            error, code = str(e), 1
+    code = comm.bcast(code, root=0)
+    if not root:
+        return code
+    if error is not None:
+        raise InputError(error)
+    if not args.quiet:
+        _print_summary(result, f"{label}, {comm.size} rank{'s' if comm.size > 1 else ''}", files)
+    if not result.converged:
+        print(f"{PROG}: warning: not converged, status {result.status} (exit {result.exit_code}): "
+              f"{' '.join(str(result.message).split())}", file=sys.stderr)
+    return code
 
 
 def _move_density(args):

@@ -77,41 +77,77 @@ def _nodes(edges: np.ndarray, order: int):
     return x, wx
 
 
-def _tensor_integral(fn, nodes, weights, check):
-    """Integrate ``fn`` over the tensor grid, in slabs along the first axis."""
+#: a level's tensor mesh and weights are kept (read-only, :func:`_level`) up to this many nodes: the mass of every
+#: frame of :func:`mkgrid.follow` and of each solve evaluates the same levels
+_CACHED_NODES = 200_000
+
+
+@lru_cache(maxsize=32)
+def _level(panels: int, breakpoints: tuple, box: tuple, order: int):
+    """The nodes and weights of one level: ``(nodes, weights, mesh, W)``, per axis and, for a tensor grid of at
+    most :data:`_CACHED_NODES` nodes, its mesh and weight tensor (else ``None``), all read-only."""
+    grids = [_nodes(_panel_edges(panels, breakpoints[k], interval=box[k]), order) for k in range(len(box))]
+    nodes = [g[0] for g in grids]
+    weights = [g[1] for g in grids]
+    mesh = W = None
+    if np.prod([len(x) for x in nodes]) <= _CACHED_NODES:
+        mesh = list(np.meshgrid(*nodes, indexing="ij"))
+        W = weights[0]
+        for k in range(1, len(nodes)):
+            W = np.multiply.outer(W, weights[k])
+    for a in [*nodes, *weights, *(mesh or ()), *(() if W is None else (W,))]:
+        a.setflags(write=False)
+    return nodes, weights, mesh, W
+
+
+def _checked_sum(fn, mesh, w, check) -> float:
+    """``sum(fn(*mesh) * w)``, the values checked by ``check``."""
+    vals = np.broadcast_to(fn(*mesh), mesh[0].shape)
+    check(vals, mesh)
+    return float(np.sum(vals * w))
+
+
+def _tensor_integral(fn, nodes, weights, check, mesh=None, W=None):
+    """Integrate ``fn`` over the tensor grid (with ``mesh`` and ``W`` given: in one piece), else in slabs along
+    the first axis."""
+    if mesh is not None:
+        return _checked_sum(fn, mesh, W, check)
     d = len(nodes)
     total = 0.0
     step = max(1, int(2e6 // max(1, np.prod([len(n) for n in nodes[1:]]))))
     for s in range(0, len(nodes[0]), step):
         coords = [nodes[0][s:s + step]] + list(nodes[1:])
         mesh = np.meshgrid(*coords, indexing="ij")
-        vals = np.broadcast_to(fn(*mesh), mesh[0].shape)
-        check(vals, mesh)
         w = weights[0][s:s + step]
         for k in range(1, d):
             w = np.multiply.outer(w, weights[k])
-        total += float(np.sum(vals * w))
+        total += _checked_sum(fn, mesh, w, check)
     return total
+
+
+#: panels per axis of the first level: in 2-D 4 (40^2 nodes), whose comparison with 8 panels (80^2) ends the
+#: quadrature for smooth densities (Examples 1, the moving bump of benchmarks/follow.py: agreeing to 1e-12,
+#: 8000 evaluations in all instead of 32,000 from 8 panels, 0.7 against 1.5 ms); a density that needs more
+#: panels costs one level of 1600 nodes more (5 % or less); 3-D 4 (40^3)
+START_PANELS = {2: 4, 3: 4}
 
 
 def gauss_legendre_mass(fn, dim, *, breakpoints=None, rtol=1e-8, order=10, start_panels=None,
                         max_level=None, check=None, box=None) -> MassResult:
     r"""Mass :math:`\int_{\Omega}\rho'` over the box (default :math:`[0,1]^d`) by composite Gauss-Legendre quadrature.
 
-    The panel count doubles until successive values agree to ``rtol``; the
-    last difference is reported as the error estimate.
+    The panel count doubles (from :data:`START_PANELS`) until successive values agree to ``rtol``; the last
+    difference is reported as the error estimate and the finer value kept.
     """
-    breakpoints = breakpoints or [()] * dim
-    box = as_box(box, dim)
-    panels = start_panels or (8 if dim == 2 else 4)
-    max_level = max_level if max_level is not None else (5 if dim == 2 else 3)
+    breakpoints = tuple(tuple(float(b) for b in bp) for bp in (breakpoints or [()] * dim))
+    box = tuple(tuple(float(x) for x in side) for side in as_box(box, dim))
+    panels = start_panels or START_PANELS.get(dim, 4)
+    max_level = max_level if max_level is not None else (6 if dim == 2 else 3)
     check = check or (lambda vals, mesh: None)
     previous, evaluations = None, 0
     for level in range(max_level + 1):
-        grids = [_nodes(_panel_edges(panels, breakpoints[k], interval=box[k]), order) for k in range(dim)]
-        nodes = [g[0] for g in grids]
-        weights = [g[1] for g in grids]
-        value = _tensor_integral(fn, nodes, weights, check)
+        nodes, weights, mesh, W = _level(panels, breakpoints, box, order)
+        value = _tensor_integral(fn, nodes, weights, check, mesh, W)
         evaluations += int(np.prod([len(n) for n in nodes]))
         if not (np.isfinite(value) and value > np.finfo(float).tiny):
             raise InputError(f"the density's mass is {value!r}: it must be a positive normal number (a density "
@@ -282,6 +318,9 @@ class Density:
 
     def check_values(self, values: np.ndarray, points: np.ndarray | Sequence[np.ndarray], where: str = "") -> None:
         """Raise :class:`InputError` naming the first non-finite or non-positive value."""
+        values = np.asarray(values)
+        if values.size and values.min() > 0 and values.max() < np.inf:  # NaN fails both: the full test below
+            return
         bad = ~np.isfinite(values) | (values <= 0)
         if not np.any(bad):
             return

@@ -135,9 +135,13 @@ def outside_vertices(vertices: np.ndarray, tol: float = 1e-12, box=None) -> int:
     or not finite."""
     d = vertices.shape[-1]
     box = box or ((0.0, 1.0),) * d
-    lo = np.array([a for a, _ in box])
-    hi = np.array([b for _, b in box])
+    lo = np.array([a for a, _ in box], dtype=float)
+    hi = np.array([b for _, b in box], dtype=float)
     slack = tol * (hi - lo)
+    if available("numba"):
+        from ._cellkernels import count_outside
+
+        return int(count_outside(np.ascontiguousarray(vertices, dtype=float).reshape(-1, d), lo - slack, hi + slack))
     inside = np.all((vertices >= lo - slack) & (vertices <= hi + slack), axis=-1)
     return int(np.sum(~inside))
 
@@ -198,9 +202,16 @@ def diagnose(vertices: np.ndarray, reference: np.ndarray, density,
     spacing = None if grid is None else grid.spacing
     box = None if grid is None else grid.box
     lo, hi = (0.0, 1.0) if grid is None else (grid.lower, grid.upper)
-    J = cell_jacobian(vertices, spacing)
-    corners = _min_corner_jacobian(vertices, spacing)
-    centres = np.clip(cell_centres(vertices), lo, hi)
+    if d == 2 and available("numba"):  # the cells' three quantities in one compiled pass, the same arithmetic
+        from ._cellkernels import diagnose_2d
+
+        J, corners, centres = diagnose_2d(np.ascontiguousarray(vertices, dtype=float), _spacing(vertices, spacing),
+                                          np.broadcast_to(np.asarray(lo, dtype=float), (2,)),
+                                          np.broadcast_to(np.asarray(hi, dtype=float), (2,)))
+    else:
+        J = cell_jacobian(vertices, spacing)
+        corners = _min_corner_jacobian(vertices, spacing)
+        centres = np.clip(cell_centres(vertices), lo, hi)
     target = 1.0 / density(centres)
     disp = global_displacement(vertices, reference, spacing)
     diag = Diagnostics(

@@ -85,16 +85,81 @@ class LinearSolver(Protocol):
         ...
 
 
+#: :class:`DirectSolver` factors a matrix as a band (:mod:`mkgrid._bandlu`) where its band LU costs at most this
+#: many multiply-adds (``n k_l k_u``): measured on Example 1's pinned Newton matrices, 0.06 ms against SuperLU's
+#: 1.0 ms at 17^2 vertices, 0.53 against 4.5 ms at 33^2, 6.9 against 22 ms at 65^2; beyond that SuperLU (whose
+#: fill grows more slowly) takes over
+BAND_MAX_WORK = 5e7
+#: a band factorisation is worth one Richardson iteration of a later Newton step
+#: (:func:`mkgrid.solvers.newton._refine`) per this many multiply-adds of its own: none at 17^2 vertices (a
+#: factorisation costs about as much as an iteration's products and solve there), 3 at 33^2; measured on
+#: Examples 1-3 at 16^2-64^2 against 0, 2, 3, 4 and 8 iterations (the differences within 1 ms a solve)
+BAND_REUSE_WORK = 4e5
+
+
 @dataclass
 class DirectSolver:
-    """Sparse LU factorisation (SuperLU via :func:`scipy.sparse.linalg.splu`)."""
+    """Sparse LU factorisation: a compiled band LU where the band is narrow (:data:`BAND_MAX_WORK`,
+    :mod:`mkgrid._bandlu`, where numba is installed), else SuperLU (:func:`scipy.sparse.linalg.splu`).
+
+    ``shape`` (optional): the vertex grid the matrices live on; a 2-D grid whose first axis is the shorter is
+    numbered with that axis fastest for the band (half the bandwidth of a 4:1 grid's ``ij`` order).  The band LU
+    does not pivot; where it refuses a pivot or its factors grow (:func:`mkgrid._bandlu.factor`), SuperLU
+    factors the matrix (``band_fallbacks`` counts those).
+    """
 
     name: str = "direct"
     stats: SolverStats = field(default_factory=SolverStats)
+    shape: tuple | None = None
+    band: bool | None = None
+    band_fallbacks: int = 0
+    _bands: tuple = field(default=(None, None, None), repr=False)
+
+    def _band_plan(self, A):
+        """``(order, (kl, ku))`` for the band LU of CSR ``A``, or ``None`` where it is not used; cached for the
+        index array the Newton matrices of one grid share."""
+        indices, order, bands = self._bands
+        if indices is A.indices:
+            return None if bands is None else (order, bands)
+        from . import _bandlu
+
+        order, bands = None, _bandlu.bandwidths(A)
+        if self.shape is not None and len(self.shape) == 2 and self.shape[0] < self.shape[1] \
+                and self.shape[0] * self.shape[1] == A.shape[0]:
+            other = _bandlu.transposed_order(self.shape)
+            other_bands = _bandlu.bandwidths(A, other)
+            if sum(other_bands) < sum(bands):
+                order, bands = other, other_bands
+        n = A.shape[0]
+        plan = (order, bands) if n * (bands[0] + 1) * (bands[1] + 1) <= BAND_MAX_WORK else None
+        self._bands = (A.indices, order, None if plan is None else bands)
+        return plan
+
+    def _use_band(self) -> bool:
+        if self.band is None:
+            from ._optional import available
+
+            self.band = available("numba")
+        return self.band
 
     def setup(self, matrix, preconditioner=None):
         t = time.perf_counter()
-        lu = spla.splu(sp.csc_matrix(matrix), permc_spec="COLAMD")
+        lu = None
+        if self._use_band():
+            A = matrix if sp.issparse(matrix) and matrix.format == "csr" else sp.csr_matrix(matrix)
+            plan = self._band_plan(A) if A.shape[0] == A.shape[1] else None
+            if plan is not None:
+                from . import _bandlu
+
+                lu = _bandlu.factor(A, *plan)
+                if lu is None:
+                    self.band_fallbacks += 1
+                    log.info("band LU refused a pivot or grew (%d unknowns): SuperLU instead", A.shape[0])
+        reuse = None
+        if lu is None:
+            lu = spla.splu(sp.csc_matrix(matrix), permc_spec="COLAMD")
+        else:
+            reuse = int(lu.n * (lu.kl + 1) * (lu.ku + 1) // BAND_REUSE_WORK)
         self.stats.setups += 1
         self.stats.setup_time += time.perf_counter() - t
 
@@ -108,6 +173,8 @@ class DirectSolver:
             self.stats.solve_time += time.perf_counter() - t0
             return x
 
+        if reuse is not None:
+            solve.reuse_iterations = reuse
         return solve
 
 
@@ -238,6 +305,14 @@ class MultigridSolver:
         if self.smoother not in ("multicolour", "lexicographic", "pyamg"):
             raise ValueError(f"smoother must be 'multicolour', 'lexicographic' or 'pyamg', got {self.smoother!r}")
 
+    @property
+    def stencil_format(self) -> bool:
+        """Whether :meth:`setup` takes matrices in the stencil format (:class:`mkgrid._vcycle.StencilMatrix`): where
+        the compiled stencil hierarchy runs (numba, a geometric coarsening, the compiled smoother, no axis of two
+        vertices)."""
+        cells, sequence = self._grid()
+        return bool(sequence) and self.smoother != "pyamg" and min(cells) >= 2 and _compiled_vcycle_available()
+
     def _grid(self):
         cells = (int(self.cells),) * self.dim if np.ndim(self.cells) == 0 else tuple(int(c) for c in self.cells)
         spacing = self.spacing if self.spacing is not None else (1.0,) * len(cells)
@@ -294,15 +369,21 @@ class MultigridSolver:
         so reuse changes the cost, never the answer.
         """
         t = time.perf_counter()
-        A = sp.csr_matrix(matrix)
-        A.sort_indices()
-        if preconditioner is None:
-            B = A
+        if _is_stencil(matrix):
+            # the compiled path's own format (mkgrid._vcycle.StencilMatrix): the preconditioner's matrix is, or is
+            # about to become, the hierarchy's finest level (see stencil_buffer); nothing is converted or copied
+            A = matrix
+            B = A if preconditioner is None else preconditioner
         else:
-            B = sp.csr_matrix(preconditioner)
-            B.sort_indices()
+            A = sp.csr_matrix(matrix)
+            A.sort_indices()
+            if preconditioner is None:
+                B = A
+            else:
+                B = sp.csr_matrix(preconditioner)
+                B.sort_indices()
         stale = self._last_iterations > 2 * self._built_iterations + 2
-        if self._preconditioner is None or not self.reuse or stale:
+        if self._preconditioner is None or not self.reuse or stale or not self._holds(B):
             self._rebuild(B)
         fresh = [self._built_iterations == float("inf")]
         # the matrix as the compiled BiCGSTAB applies it (after a rebuild from it: the hierarchy's finest level)
@@ -343,13 +424,62 @@ class MultigridSolver:
 
         return solve
 
+    def _holds(self, B) -> bool:
+        """Whether the current V-cycle may serve ``B``: any V-cycle for a CSR matrix (reuse), for a stencil matrix
+        only the hierarchy whose finest level it is (written there by :meth:`stencil_buffer`'s caller)."""
+        if not _is_stencil(B):
+            return True
+        return self._stencil is not None and self._stencil._vals is not None and B.shares(self._stencil.finest)
+
+    def stencil_buffer(self, codes) -> np.ndarray:
+        """Where to assemble the next preconditioning matrix in the stencil format (``codes`` its finest codes): an
+        array of the hierarchy's size whose start takes the finest level's values.
+
+        The current hierarchy's own values where it has that layout: the new matrix then replaces the old one's
+        finest level in place (its coarse levels are kept while they precondition well, else rebuilt in place), so
+        no two generations of the matrix or the hierarchy are ever held.  Else a new array.
+        """
+        cells, sequence = self._grid()
+        from ._vcycle import hierarchy_size
+
+        size = hierarchy_size(cells, sequence, codes)
+        h = self._stencil
+        if h is not None and h._vals is not None and h._vals.size == size and np.array_equal(h._codes[0], codes):
+            return h._vals
+        self.release()  # the old hierarchy cannot be refreshed: drop it before the new one is assembled
+        return np.empty(size)
+
+    def release(self) -> None:
+        """Drop the V-cycle and its memory (the next :meth:`setup` builds a new one); the statistics stay."""
+        if self._stencil is not None:
+            self._stencil.release()
+        self._stencil = self._preconditioner = None
+        self._built_iterations = self._last_iterations = float("inf")
+
     def _rebuild(self, A):
         """A fresh V-cycle for ``A``; which one is the class docstring's list, the first that applies.
 
         A stencil hierarchy reuses the memory of the one it replaces (first touching fresh memory costs page faults
-        of the order of a cycle on the finest grid here)."""
+        of the order of a cycle on the finest grid here); a stencil matrix that is the current hierarchy's finest
+        level has its coarse levels rebuilt in place."""
+        if _is_stencil(A) and self._stencil is not None and self._stencil._vals is not None and \
+                A.shares(self._stencil.finest):
+            self._stencil.rebuild_coarse()
+            self._built_iterations = float("inf")
+            self.stats.setups += 1
+            return
         old, self._stencil, self._preconditioner = self._stencil, None, None
         cells, sequence = self._grid()
+        if _is_stencil(A):  # only the stencil hierarchy reads this format (the caller checked it may be used)
+            from ._vcycle import StencilHierarchy
+
+            if old is not None:
+                old.release()  # before the new hierarchy exists: never two of them
+            self._stencil = StencilHierarchy(A, cells, sequence, smoother=self.smoother, parallel=self.parallel)
+            self._preconditioner = self._stencil.preconditioner()
+            self._built_iterations = float("inf")
+            self.stats.setups += 1
+            return
         if sequence and _compiled_vcycle_available() and self.smoother != "pyamg":
             from ._vcycle import StencilHierarchy
 
@@ -395,6 +525,11 @@ class MultigridSolver:
         return x, count[0], relres, info
 
 
+def _is_stencil(matrix) -> bool:
+    """Whether ``matrix`` is a :class:`mkgrid._vcycle.StencilMatrix` (without importing numba's module)."""
+    return type(matrix).__name__ == "StencilMatrix" and hasattr(matrix, "codes")
+
+
 LINEAR_SOLVERS = ("auto", "direct", "multigrid")
 
 
@@ -416,7 +551,7 @@ def make_linear_solver(name: str, grid) -> LinearSolver:
         geometric = bool(coarsening_levels(grid.cells, grid.spacing))
         name = "multigrid" if (geometric or grid.dim == 3) else "direct"
     if name == "direct":
-        return DirectSolver()
+        return DirectSolver(shape=tuple(grid.shape))
     if name == "multigrid":
         return MultigridSolver(grid.cells, grid.dim, tuple(float(h) for h in grid.spacing))
     raise InputError(f"linear_solver must be one of {', '.join(LINEAR_SOLVERS)}, got {name!r}")

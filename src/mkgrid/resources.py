@@ -34,7 +34,7 @@ ENV_LIMIT = "MKGRID_MEMORY_LIMIT"
 _MIB = 2**20
 
 #: ``dim -> (bytes per vertex, baseline bytes)`` of :func:`estimate_memory` (the fit is in its docstring)
-_FIT = {2: (1100, 200 * _MIB), 3: (2000, 250 * _MIB)}
+_FIT = {2: (1100, 200 * _MIB), 3: (700, 250 * _MIB)}
 
 _UNITS = {"": 1, "K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40}
 
@@ -77,16 +77,19 @@ def estimate_memory(n, dim: int) -> int:
       1024² 1140-1185 MiB, 2048² 4154 MiB: 930-1030 bytes per vertex between
       successive sizes, over a 180 MiB start.  Used: 1100 bytes per vertex +
       200 MiB (1024²: 1302 MiB, 2048²: 4604 MiB estimated).
-    * 3-D (Examples 4-6): 40³ 290 MiB, 64³ 592-646 MiB, 80³ 957-1044 MiB,
-      96³ 1561-1638 MiB, 128³ 3352-3595 MiB, 160³ 7208 MiB: 1490, 1660,
-      1730 and 1870 bytes per vertex between successive sizes (the cost per
-      vertex grows slowly with n), over a 180-230 MiB start.  Used: 2000
-      bytes per vertex + 250 MiB (80³: 1264 MiB, 128³: 4344 MiB, 160³:
-      8210 MiB estimated).
+    * 3-D (Examples 4-6), since issue 12 (the multigrid path assembles in the
+      stencil format, no level's data outlives it, docs/method.md "Memory"):
+      Example 4 at 128³ 1298-1306 MiB (620-638 bytes per vertex, the
+      start included), 256³ 8614 MiB (532 bytes per vertex); before, 64³
+      592-646 MiB, 128³ 2970-3595 MiB, 160³ 7208 MiB.  40³ 251 MiB, 80³
+      510 MiB.  Where the exact Newton matrix differs from the monotone one
+      (Example 6, hard densities) a step holds both: 152 bytes per vertex
+      more, which the margin covers.  Used: 700 bytes per vertex + 250 MiB
+      (80³: 605 MiB, 128³: 1683 MiB, 256³: 11.3 GiB estimated).
 
-    The estimate exceeds every measured peak by 10-30 %.  Well beyond 160³
-    the 3-D estimate may fall short if the growth per vertex goes on.  The
-    thesis method and the coarse levels of the coarse-to-fine start need less.
+    The 2-D fit predates issue 12 (whose changes lower 2-D peaks as well) and
+    is kept: it stays over.  The estimate exceeds every measured peak by
+    10-35 %.  The thesis method and the coarse levels of the coarse-to-fine start need less.
     """
     if dim not in _FIT:
         raise InputError(f"dim must be 2 or 3, got dim={dim!r}")

@@ -54,17 +54,22 @@ def _solve_level(grid: Grid, density: Density, opts, v0: np.ndarray, timer: Time
     return cont, solver
 
 
-#: under ``linear_solver="auto"``, 2-D grids of at most this many vertices are solved with sparse LU (its
-#: factorisation reused between Newton steps, :func:`~mkgrid.solvers.newton._null_space_step`): measured on
-#: Example 1's Newton matrices, 17^2 vertices take 1.0 ms to factor and 0.04 ms a solve against 1.4 ms to build
-#: the V-cycle and 0.5 ms a solve; 33^2 4.9 ms to factor against 1.9 ms and 0.7 ms
-DIRECT_MAX_VERTICES = 17**2
+#: under ``linear_solver="auto"``, 2-D grids of at most this many vertices are solved by LU (its factorisation
+#: reused between Newton steps, :func:`~mkgrid.solvers.newton._null_space_step`), compiled as a band
+#: (:mod:`mkgrid._bandlu`).  Measured on Example 1's pinned Newton matrices (CPU time, one thread): 17^2 vertices
+#: take 0.06 ms to factor (SuperLU 1.0) and 0.02 ms a solve of both right-hand sides; 33^2 0.53 ms (SuperLU 4.5)
+#: and 0.09 ms, against a V-cycle's 0.11 ms set-up and 0.56 ms for BiCGSTAB to 1e-3 a step; 65^2 6.9 ms, where
+#: multigrid's 2.3 ms a step wins.  Whole solves (Examples 1-3, side by side): 32^2 17.4-25.0 -> 13.5-21.0 ms
+DIRECT_MAX_VERTICES = 33**2
+#: ... and this many where numba is missing (SuperLU: its factorisation costs 4.5 ms at 33^2)
+DIRECT_MAX_VERTICES_SUPERLU = 17**2
 
 
 def linear_solver(name: str, grid: Grid):
     """The linear solver of a level: :func:`~mkgrid.linalg.make_linear_solver`, but LU on small 2-D grids
     under ``"auto"`` (:data:`DIRECT_MAX_VERTICES`)."""
-    if name == "auto" and grid.dim == 2 and grid.size <= DIRECT_MAX_VERTICES:
+    limit = DIRECT_MAX_VERTICES if available("numba") else DIRECT_MAX_VERTICES_SUPERLU
+    if name == "auto" and grid.dim == 2 and grid.size <= limit:
         name = "direct"
     return make_linear_solver(name, grid)
 
@@ -116,13 +121,24 @@ def _nested_solve(grid: Grid, density: Density, opts, timer: Timer, coarse_histo
     for i, g in enumerate(grids):
         below = len(grids) - 1 - i
         tol = opts.tol if below == 0 else max(opts.tol, _estimate_tol(g) if below == 1 else opts.coarse_tol)
-        out, solver = _solve_level(g, density, replace(opts, tol=tol), v, timer)
+        v, (out, solver) = None, _solve_level(g, density, replace(opts, tol=tol), v, timer)
+        # a finished level keeps only what the error estimate and follow read (v and the vertices), and its linear
+        # solver lets go of its hierarchy: no level's data outlives it (issue 12; docs/method.md, "Memory")
+        _release(solver)
         levels.append((g, out))
         if below:
             coarse_history.extend(out.history)
+            out.state = replace(out.state, field=None, rho=None, dual=None)
             halved = tuple(k for k, (c, f) in enumerate(zip(g.cells, grids[i + 1].cells)) if f != c)
             v = refine_cubic(out.state.v, axes=halved) if out.converged else np.zeros(grids[i + 1].shape)
     return out, solver, levels
+
+
+def _release(solver) -> None:
+    """Let ``solver`` drop its preconditioner's memory (a multigrid hierarchy); its name and statistics stay."""
+    release = getattr(solver, "release", None)
+    if release is not None:
+        release()
 
 
 def _run(grid: Grid, density: Density, method: str, opts, timer: Timer, coarse_history: list,
@@ -198,7 +214,7 @@ def _dimension(density, n, box) -> int:
 
 
 def solve(density=1, *, n=80, dim: int | None = None, box=None, method: str = "newton",
-          initial_potential: np.ndarray | None = None, **options) -> GridResult:
+          initial_potential: np.ndarray | None = None, backend: str = "serial", **options) -> GridResult:
     r"""Generate the optimal-transport grid that equidistributes ``density``.
 
     Solves :math:`\det D^2u\;\rho'(\nabla u) = 1` (2.5) with
@@ -234,11 +250,24 @@ def solve(density=1, *, n=80, dim: int | None = None, box=None, method: str = "n
         :class:`ThesisOptions`).  With ``method="thesis"`` and an example
         number, the example's :math:`\lambda` parameters
         (``Example.thesis_options``) are the defaults.
+    backend : str
+        ``"serial"`` (default) or ``"petsc"``: the distributed solve on
+        PETSc and MPI, run under ``mpiexec -n P`` (:mod:`mkgrid.distributed`,
+        ``docs/scaling.md``; needs ``pip install 'mkgrid[mpi]'``); rank 0
+        gets the GridResult, the other ranks a
+        :class:`~mkgrid.distributed.solve.RankResult` with the same status.
 
     Returns
     -------
     GridResult
     """
+    from ..distributed import check_backend
+
+    if check_backend(backend) == "petsc":
+        from ..distributed import distributed_solve
+
+        return distributed_solve(density, n=n, dim=dim, box=box, method=method,
+                                 initial_potential=initial_potential, **options)
     grid, opts = _setup(density, n, dim, box, method, options)
     v0 = None
     if initial_potential is not None:
@@ -319,9 +348,9 @@ def _startup() -> float:
 
 @functools.cache
 def _warm_up_kernels() -> None:
-    from .. import _assembly, _cellkernels, _evaluate, _kernels, _vcycle
+    from .. import _assembly, _bandlu, _cellkernels, _evaluate, _kernels, _vcycle
 
-    for module in (_kernels, _vcycle, _evaluate, _assembly, _cellkernels):
+    for module in (_kernels, _vcycle, _evaluate, _assembly, _cellkernels, _bandlu):
         module.warm_up()
 
 
@@ -343,7 +372,7 @@ def _result(grid: Grid, method: str, opts, unit: Density, out, solver, coarse_hi
         kappa=out.kappa, converged=status is Status.CONVERGED, status=status, message=message,
         iterations=out.iterations, function_evaluations=out.fevals, history=out.history,
         coarse_history=coarse_history, diagnostics=diagnostics, jacobian=J, target_jacobian=target,
-        nonmonotone_points=int(monotone_violations(st.field.controls, h=grid.spacing).sum()),
+        nonmonotone_points=_nonmonotone_points(st.field.controls, grid),
         constrained_points=int(st.field.constrained.sum()),
         mass_scale=unit.scale, mass_error_estimate=unit.mass().relative_error_estimate,
         timings=timings, linear_solver=solver.name, linear_iterations=solver.stats.iterations,
@@ -361,6 +390,21 @@ def _result(grid: Grid, method: str, opts, unit: Density, out, solver, coarse_hi
 
         warn_if_poor(quality, stacklevel=stacklevel)
     return result
+
+
+def _nonmonotone_points(controls: np.ndarray, grid: Grid) -> int:
+    """How many vertices' selected stencils are not monotone (:func:`~mkgrid.stencils.monotone_violations`;
+    compiled, one pass, where numba is installed)."""
+    if not available("numba"):
+        return int(monotone_violations(controls, h=grid.spacing).sum())
+    from .._cellkernels import count_nonmonotone
+    from ..grid import axis_scales
+
+    s = axis_scales(grid.spacing)
+    scaled = not np.allclose(s, 1.0, rtol=0, atol=1e-15)
+    d = grid.dim
+    return int(count_nonmonotone(np.ascontiguousarray(controls, dtype=float).reshape(-1, d, d),
+                                 np.multiply.outer(s, s), scaled, 1e-10))
 
 
 def _quality(vertices: np.ndarray):

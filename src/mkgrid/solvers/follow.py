@@ -19,14 +19,23 @@ needs more than twice the iterations of the first after the last rebuild,
 The initial guess
 -----------------
 Frame 0 is solved as :func:`~mkgrid.solve` would (coarse to fine from the
-identity).  Frame 1 starts from frame 0's potential, every later frame from
-the linear extrapolation :math:`v_k = 2v_{k-1} - v_{k-2}` of the last two
-(:math:`v = u - \tfrac12|x|^2`); the estimate's coarse grid likewise.  If
-Newton's method fails from the extrapolated guess it is retried from the last
-solution, and if that fails too the frame is solved cold, as frame 0.  A
-frame whose final status is not ``converged`` is yielded as it is (its
-``status`` says why); the next frame does not start from it but from the
-last converged frames.
+identity).  From frame 1 on, the grid of half the cells (the error
+estimate's) is solved first, from the linear extrapolation
+:math:`c_k = 2c_{k-1} - c_{k-2}` of its last two solutions (frame 1: the last
+one; :math:`v = u - \tfrac12|x|^2`), and the fine grid then starts from its
+own extrapolation :math:`2v_{k-1} - v_{k-2}` plus the cubic interpolation of
+the change the coarse solve made to its guess, :math:`I(c_k^* - c_k)`: a
+two-grid correction, which removes the smooth part of the extrapolation's
+error (measured on frame 4 of the moving bump of ``benchmarks/follow.py`` at 64²: the
+vertex error of the guess 3.4e-4 -> 8e-6, the first residual 4.8e-2 ->
+1.4e-2, after one Newton step 1.9e-3 -> 1.6e-4; 11 of 49 frames then
+converge in one fine step instead of none).  If Newton's method fails from
+it, the plain extrapolation and then the last solution are tried, and if
+those fail too the frame is solved cold, as frame 0.  A frame whose final
+status is not ``converged`` is yielded as it is (its ``status`` says why);
+the next frame does not start from it but from the last converged frames.
+The small levels are solved with the band LU of :mod:`mkgrid._bandlu`
+(:func:`~mkgrid.solvers.driver.linear_solver`), as in :func:`~mkgrid.solve`.
 
 The frames' masses are computed each time (the density changes); a
 :class:`~mkgrid.density.Density` built from samples carries its exact mass,
@@ -42,8 +51,19 @@ from dataclasses import replace
 import numpy as np
 
 from ..errors import InputError
-from ..linalg import make_linear_solver
-from .driver import _bind, _estimate_tol, _nested_solve, _normalised, _result, _setup, _solve_level, _startup, _threads
+from ..grid import refine_cubic
+from .driver import (
+    _bind,
+    _estimate_tol,
+    _nested_solve,
+    _normalised,
+    _result,
+    _setup,
+    _solve_level,
+    _startup,
+    _threads,
+    linear_solver,
+)
 from .estimate import estimate_error
 from .problem import Timer
 from .result import GridResult
@@ -58,6 +78,12 @@ def _guess(previous: list[np.ndarray], extrapolate: bool) -> list[np.ndarray]:
     if extrapolate and len(previous) >= 2:
         return [2.0 * previous[-1] - previous[-2], previous[-1]]
     return [previous[-1]]
+
+
+def _corrected(guess: np.ndarray, coarse_guess: np.ndarray, coarse_solution: np.ndarray, axes) -> np.ndarray:
+    r"""The two-grid correction of a fine guess: ``guess`` plus the cubic interpolation of what the coarse
+    solve changed in its own guess (made the same way), :math:`v + I(c^* - c)`."""
+    return guess + refine_cubic(coarse_solution - coarse_guess, axes=axes)
 
 
 def follow(densities: Iterable, *, n=80, dim: int | None = None, box=None, method: str = "newton",
@@ -102,13 +128,17 @@ def follow(densities: Iterable, *, n=80, dim: int | None = None, box=None, metho
         return
     grid, opts = _setup(first, n, dim, box, method, options)
     t_start = _startup()
-    fine_solver = make_linear_solver(opts.linear_solver, grid)
+    fine_solver = linear_solver(opts.linear_solver, grid)
     cells = tuple(c // 2 for c in grid.cells)
     coarse = grid.with_cells(cells) if min(cells) >= 2 else None
     coarse_opts = replace(opts, tol=_estimate_tol(coarse)) if coarse is not None else None
-    coarse_solver = make_linear_solver(opts.linear_solver, coarse) if coarse is not None else None
-    fine_previous: list[np.ndarray] = []
-    coarse_previous: list[np.ndarray] = []
+    coarse_solver = linear_solver(opts.linear_solver, coarse) if coarse is not None else None
+    # the fine grid refines the coarse one along these axes (all: the two-grid correction applies)
+    halved = None
+    if coarse is not None and all(f == 2 * c for f, c in zip(grid.cells, cells)):
+        halved = tuple(range(grid.dim))
+    fine_previous: list[tuple[int, np.ndarray]] = []  # (frame, potential) of the last converged frames
+    coarse_previous: list[tuple[int, np.ndarray]] = []
 
     def frames_with_first():
         yield first
@@ -125,8 +155,23 @@ def follow(densities: Iterable, *, n=80, dim: int | None = None, box=None, metho
             timer = Timer()
             coarse_history: list = []
             t0 = time.perf_counter()
+            # the estimate's grid first, from its own warm start: its change then corrects the fine guess
+            coarse_out, used = None, None
+            coarse_guesses = _guess([c for _, c in coarse_previous], extrapolate) if fine_previous else []
+            for j, guess in enumerate(coarse_guesses):
+                coarse_out, _ = _solve_level(coarse, unit, coarse_opts, guess, timer, solver=coarse_solver)
+                if coarse_out.converged:
+                    used = j
+                    break
+            fine_guesses = _guess([v for _, v in fine_previous], extrapolate)
+            if used is not None and halved is not None and \
+                    [k for k, _ in coarse_previous] == [k for k, _ in fine_previous]:
+                # both grids' guesses made alike from the same frames: first the fine one plus the interpolated
+                # change the coarse solve made to its guess, then the plain ones
+                fine_guesses.insert(0, _corrected(fine_guesses[used], coarse_guesses[used], coarse_out.state.v,
+                                                  halved))
             out, solver, levels, t_fine = None, fine_solver, [], 0.0
-            for guess in _guess(fine_previous, extrapolate):
+            for guess in fine_guesses:
                 t1 = time.perf_counter()
                 out, _ = _solve_level(grid, unit, opts, guess, timer, solver=fine_solver)
                 t_fine += time.perf_counter() - t1
@@ -140,23 +185,21 @@ def follow(densities: Iterable, *, n=80, dim: int | None = None, box=None, metho
             estimate = None
             if out.converged and coarse is not None:
                 solved = {g.cells: o for g, o in levels if o.converged}
-                coarse_out = solved.get(cells)
-                for guess in ([] if coarse_out is not None else _guess(coarse_previous, extrapolate)):
-                    coarse_out, _ = _solve_level(coarse, unit, coarse_opts, guess, timer, solver=coarse_solver)
-                    if coarse_out.converged:
-                        break
+                if cells in solved:  # a cold solve's own level N/2
+                    coarse_out = solved[cells]
                 if coarse_out is None or not coarse_out.converged:
                     coarse_out, _, _ = _nested_solve(coarse, unit, coarse_opts, timer, [])
                 if coarse_out.converged:
                     estimate = estimate_error(out.state.vertices, coarse_out.state.vertices, grid, coarse)
-                    coarse_previous = (coarse_previous + [coarse_out.state.v])[-2:]
-                else:
-                    coarse_previous = []
             wall = time.perf_counter() - t0
             timings = {"normalisation": t_norm, "startup": t_start if index == 0 else 0.0, "wall_time": wall,
                        "fine_iterations": t_fine}
             result = _result(grid, method, opts, unit, out, solver, coarse_history, estimate, timer, timings,
                              continuation_steps=sum(o.continuation_steps for _, o in levels), stacklevel=3)
         if result.converged:
-            fine_previous = (fine_previous + [out.state.v])[-2:]
+            fine_previous = (fine_previous + [(index, out.state.v)])[-2:]
+        if coarse_out is not None and coarse_out.converged:
+            coarse_previous = (coarse_previous + [(index, coarse_out.state.v)])[-2:]
+        elif out.converged:  # the estimate's grid failed (else it was not reached): no warm start for it
+            coarse_previous = []
         yield result

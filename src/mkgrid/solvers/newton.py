@@ -85,9 +85,13 @@ def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, solv
         dv = dv.reshape(grid.shape)
         step, phi0 = 1.0, rec.residual
         best = (float("inf"), None, 0.0)
+        # the line search needs only the current potential: the rest of the state (controls, vertices, density:
+        # ~130 bytes per vertex in 3-D, at the solve's peak beside the trial's) is let go, and evaluated again
+        # (the same values) only where the level ends here
+        v_now, st, r, outcome, trial = st.v, None, None, None, None
         while True:
             try:
-                trial = problem.evaluate(st.v + step * dv)
+                trial = problem.evaluate(v_now + step * dv)
                 phi = rms(trial.value - (kappa + step * dk))
             except NonFiniteIterate:
                 trial, phi = None, float("inf")
@@ -106,11 +110,12 @@ def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, solv
                 log.info("cells %s it=%d: no decrease, non-monotone step %.3g (residual x%.3f)", grid.cells, it, step,
                          phi / phi0)
             else:
-                return outcome(Status.LINE_SEARCH_FAILED,
+                return Outcome(problem.evaluate(v_now), kappa, False, Status.LINE_SEARCH_FAILED,
                                f"iteration {it + 1}: no step length down to {MIN_STEP:.1e} reduces the residual "
-                               f"(max |mu - kappa| = {res_max:.2e} > tol = {opts.tol:.1e})", fevals=fevals)
+                               f"(max |mu - kappa| = {res_max:.2e} > tol = {opts.tol:.1e})", it, fevals, history)
         if trial is None or not np.isfinite(phi):
-            return outcome(Status.DIVERGED, f"iteration {it + 1}: the iterate is not finite", fevals=fevals)
+            return Outcome(problem.evaluate(v_now), kappa, False, Status.DIVERGED,
+                           f"iteration {it + 1}: the iterate is not finite", it, fevals, history)
         rec.step = rms(step * dv)
         rec.step_length = step
         rec.function_evaluations = fevals
@@ -148,15 +153,20 @@ class _Carry:
 
 def _refine(K, solve, B: np.ndarray, rtol: float):
     """Richardson iteration on ``K X = B`` preconditioned by an earlier factorisation ``solve``; ``None``
-    where it does not reach ``rtol`` (relative, per column) within :data:`REUSE_ITERATIONS` iterations each
+    where it does not reach ``rtol`` (relative, per column) within :data:`REUSE_ITERATIONS` iterations (or the
+    fewer its ``reuse_iterations`` allows, :class:`~mkgrid.linalg.DirectSolver`) each
     contracting by :data:`REUSE_CONTRACTION`, or where the iterations still needed at the observed rate
     would pass that limit.  Decided by counts, never by the clock: the same input gives the same grid
     whatever the machine's load (a time budget here made two identical solves differ by 4e-8)."""
+    # a factorisation cheap against its solves (a small band LU) says how many iterations it is worth
+    limit = min(REUSE_ITERATIONS, getattr(solve, "reuse_iterations", REUSE_ITERATIONS))
+    if limit <= 0:
+        return None
     norm_b = np.sqrt(np.sum(B * B, axis=0))
     norm_b[norm_b == 0] = 1.0
     X = solve(B)
     previous = 1.0  # the first residual, (I - K M^-1) B, is the rate itself
-    for k in range(REUSE_ITERATIONS):
+    for k in range(limit):
         R = B - K @ X
         rel = float(np.max(np.sqrt(np.sum(R * R, axis=0)) / norm_b))
         if rel <= rtol:
@@ -165,7 +175,7 @@ def _refine(K, solve, B: np.ndarray, rtol: float):
         if not rate <= REUSE_CONTRACTION:
             return None
         needed = math.ceil(math.log(rtol / rel) / math.log(rate))
-        if k + 1 + needed > REUSE_ITERATIONS:
+        if k + 1 + needed > limit:
             return None
         previous = rel
         X += solve(R)
@@ -197,6 +207,11 @@ def _null_space_step(problem: Problem, st: State, opts, solver, rhs, rtol, carry
     carry = carry if isinstance(carry, _Carry) else _Carry()
     exact = solver.name == "direct"
     shift = 0.0 if exact else NULL_SPACE_SHIFT
+    if not exact and opts.linearize_density and problem._constants is not None and \
+            getattr(solver, "stencil_format", False):
+        y1 = _stencil_step(problem, st, solver, rhs, rtol)
+        mean = float(np.mean(y1))
+        return y1 - mean, -NULL_SPACE_SHIFT * mean, carry
     if opts.linearize_density:
         K, M = problem.newton_matrices(st, pin=exact, shift=shift)
     else:
@@ -232,3 +247,29 @@ def _null_space_step(problem: Problem, st: State, opts, solver, rhs, rtol, carry
     problem.timer.solve += time.perf_counter() - t
     mean = float(np.mean(y1))
     return y1 - mean, -NULL_SPACE_SHIFT * mean, carry
+
+
+def _stencil_step(problem: Problem, st: State, solver, rhs, rtol):
+    r"""The multigrid null-space step of :func:`_null_space_step` with the matrices in the stencil format.
+
+    The monotone matrix is assembled into the hierarchy's finest level (:meth:`Problem.newton_stencils`,
+    :meth:`~mkgrid.linalg.MultigridSolver.stencil_buffer`), the exact one beside it only where it differs; the
+    Krylov iteration applies them as they are.  Why: one array of values per matrix, no CSR copy, no pattern, no
+    older generation (measured at 128^3, Example 4: 1.45 kB per vertex at the peak before, see docs/method.md).
+    Returns ``y`` (the solution of :math:`K_\varepsilon y = \kappa - \mu`, mean not yet removed).
+    """
+    K, M = problem.newton_stencils(st, solver.stencil_buffer, shift=NULL_SPACE_SHIFT)
+    t = time.perf_counter()
+    solve = solver.setup(K, preconditioner=M)
+    problem.timer.setup += time.perf_counter() - t
+    t = time.perf_counter()
+    try:
+        y = solve(rhs, rtol=rtol)
+    except LinearSolverError as e:
+        if M is None:
+            raise
+        log.info("cells %s: the exact Newton matrix failed (%s); the monotone one instead", problem.grid.cells, e)
+        del solve, K
+        y = solver.setup(M)(rhs, rtol=rtol)
+    problem.timer.solve += time.perf_counter() - t
+    return y

@@ -93,7 +93,6 @@ class Problem:
     def __init__(self, grid: Grid, density: Density, timer: Timer | None = None, *, average: bool = False):
         self.grid = grid
         self.density = density
-        self.pattern = pattern(grid)
         self.timer = timer or Timer()
         self.averager = DualCellAverage(grid, density) if average else None
         c = _grid_constants(grid)
@@ -102,6 +101,12 @@ class Problem:
         # the compiled evaluation's denominators, and whether its controls run serial (small grids)
         self._constants = c.constants
         self._serial = _evaluate is not None and grid.size < _evaluate.SERIAL_BELOW
+
+    @property
+    def pattern(self):
+        """The CSR :class:`~mkgrid.stencils.StencilPattern` of the grid (cached per grid), built on first use: the
+        compiled multigrid path assembles in the stencil format and never needs it (84 bytes per vertex in 3-D)."""
+        return pattern(self.grid)
 
     def evaluate(self, v: np.ndarray) -> State:
         r"""The discrete HJB value :math:`\mu` and the optimal controls at potential ``v``."""
@@ -116,7 +121,11 @@ class Problem:
         if not np.all(np.isfinite(rho) & (rho > 0)):
             self.density.check_values(rho, vertices, " (near a moved vertex)")
         f = 1.0 / rho
-        field = _evaluate.controls(diag, cp, cm, f) if self._serial else optimal_controls(diag, cp, cm, f)
+        if _evaluate is not None:
+            # the field's Hessian is not kept (nothing reads it: 72 bytes per vertex and evaluation in 3-D)
+            field = _evaluate.controls(diag, cp, cm, f, hessian=False, parallel=not self._serial)
+        else:
+            field = optimal_controls(diag, cp, cm, f)
         self.timer.controls += time.perf_counter() - t
         return State(v, vertices, field, rho, dual)
 
@@ -232,6 +241,46 @@ class Problem:
                                   pin=self.pin if pin else None)
         self.timer.assembly += time.perf_counter() - t
         return K, (None if np.array_equal(K.data, M.data) else M)
+
+
+    def newton_stencils(self, state: State, buffer, *, shift: float = 0.0):
+        r""":meth:`newton_matrices` in the stencil format of the compiled multigrid (no CSR values, no pattern).
+
+        ``buffer`` is a function of the stencil's codes that gives the array to assemble the monotone matrix into
+        (:meth:`mkgrid.linalg.MultigridSolver.stencil_buffer`: the start of the hierarchy's own values).  Returns
+        ``(K, M)`` as :class:`mkgrid._vcycle.StencilMatrix`, ``M`` ``None`` where the two coincide; the values are
+        those of :meth:`newton_matrices` converted (tested).  Memory: the control correction enters at its rows
+        only (no copy of the controls), and :math:`K` is compared with :math:`M` before it is stored, so where they
+        coincide (Examples 1-5) one array of values is all a Newton step assembles.
+        """
+        from .. import _assembly
+        from .._vcycle import StencilMatrix
+        from ..stencils import offsets
+
+        t = time.perf_counter()
+        grid, d = self.grid, self.grid.dim
+        c, C = self._linearisation(state)
+        controls = state.field.controls.reshape(-1, d, d)
+        rows = m_rows = k_rows = None
+        if C is not None and C[0].size:
+            rows = C[0]
+            m_rows = _evaluate.monotone_rows(controls, rows, C[1], self._scale2, self._scaled)
+            k_rows = controls[rows] + C[1]
+        offs = offsets(d)
+        codes = _assembly.stencil_codes(d, offs)
+        buf = buffer(codes)
+        values = buf[:grid.size * codes.size]
+        _assembly.stencil_data(grid.cells, offs, controls, grid.spacing, c, "hybrid", shift, None, rows, m_rows,
+                               out=values)
+        M = StencilMatrix(values, codes, grid.size, buffer=buf)
+        _, differ = _assembly.stencil_data(grid.cells, offs, controls, grid.spacing, c, "central", shift, None, rows,
+                                           k_rows, out=values, compare=True)
+        K = None
+        if differ:
+            K = StencilMatrix(_assembly.stencil_data(grid.cells, offs, controls, grid.spacing, c, "central", shift,
+                                                     None, rows, k_rows)[0], codes, grid.size)
+        self.timer.assembly += time.perf_counter() - t
+        return (M, None) if K is None else (K, M)
 
 
 def rms(x) -> float:
