@@ -341,9 +341,13 @@ def _startup() -> float:
     Each module's kernels are loaded once per process (compiled once per machine, numba's cache)."""
     t0 = time.perf_counter()
     preload()
-    if available("numba"):
+    if available("numba") and not _WARMING:
         _warm_up_kernels()
     return time.perf_counter() - t0
+
+
+#: set while :func:`_warm_up_solves` runs its solves (whose own start-up must not warm up again)
+_WARMING = False
 
 
 @functools.cache
@@ -352,6 +356,43 @@ def _warm_up_kernels() -> None:
 
     for module in (_kernels, _vcycle, _evaluate, _assembly, _cellkernels, _bandlu):
         module.warm_up()
+    _warm_up_solves()
+
+
+def _warm_up_solves() -> None:
+    """Tiny solves through the real paths, so that no kernel is loaded inside a timed solve.
+
+    Why: numba compiles a kernel apart for every combination of argument types and flags, and the solves pass
+    read-only arrays (the grid's spacing, cached per-grid tables, the pattern's int32 indices) that the modules'
+    own warm-ups on made-up inputs did not all foresee (measured: six kernels were still loaded inside the first
+    timed solve of a process, 0.10 s instead of 0.019 s for Example 1 at 40^2).  The densities: a smooth bump
+    and a jump (the screened averaging and an exact Newton matrix unlike the monotone one), 2-D on the band LU
+    and on multigrid, 3-D on multigrid.
+    """
+    global _WARMING
+
+    def bump(*x):
+        return 1.0 + 4.0 * np.exp(-sum((c - 0.4) ** 2 for c in x) / 0.05)
+
+    def step(*x):
+        return 1.0 + (x[0] > 0.55)
+
+    runs = [(2, 8, "auto"), (2, 8, "multigrid"), (3, 4, "auto")]
+    package_log = logging.getLogger("mkgrid")
+    level, _WARMING = package_log.level, True
+    package_log.setLevel(logging.CRITICAL)  # their statuses are nobody's business
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for d, n, linear in runs:
+                # the jump's mass is known (1 + 0.45): no adaptive quadrature of a discontinuity
+                for density in (bump, Density(step, d, known_mass=1.45)):
+                    t = time.perf_counter()
+                    solve(density, n=n, dim=d, linear_solver=linear)
+                    log.debug("warm-up solve %s %d^%d %s: %.3f s", linear, n, d, density, time.perf_counter() - t)
+    finally:
+        _WARMING = False
+        package_log.setLevel(level)
 
 
 def _result(grid: Grid, method: str, opts, unit: Density, out, solver, coarse_history: list, estimate, timer: Timer,
