@@ -59,13 +59,14 @@ for obj, name in ((problem.Problem, "evaluate"), (problem.Problem, "newton_stenc
                   (problem.Problem, "newton_matrices"), (linalg.MultigridSolver, "setup"),
                   (linalg.MultigridSolver, "_bicgstab"), (driver, "_solve_level"), (driver, "_estimate")):
     wrap(obj, name)
+target = None
 mkgrid.solve(4, n=8)  # load the kernels outside the trace
 def run():
     events.clear()
     tracemalloc.start(12)
+    mark("start")  # event 0: the interval of the highest peak always has a start to snapshot
     mkgrid.solve(4, n=n)
     tracemalloc.stop()
-target = None
 run()
 # the interval with the highest peak ends at event i; the snapshot is taken at its start (event i - 1)
 i = max(range(len(events)), key=lambda j: events[j][2])
@@ -112,7 +113,7 @@ def measure(sizes, timeout: float, traced: bool = True) -> dict:
         plain = child(_PLAIN, n, timeout)
         row = {"n": n, "vertices": vertices, **plain,
                "peak_bytes_per_vertex": plain["maxrss_kib"] * 1024 / vertices}
-        if traced and n <= 128:  # tracemalloc's snapshots cost minutes and memory at 256^3
+        if traced and n in (64, 128):  # tracemalloc's snapshots cost minutes (and memory at 256^3)
             row["traced"] = child(_TRACED, n, timeout)
         rows.append(row)
         print(f"n={n:4d} {row['status']} peak {plain['maxrss_kib'] / 1024:8.0f} MiB "

@@ -289,6 +289,11 @@ def render(rows, command, header) -> str:
         lines += render_extra(header["extra"], by, total if len(thesis_runs) == 24 else None)
         if header["extra"].get("memory"):
             lines += _memory().render(header["extra"]["memory"], "python benchmarks/memory.py --full")
+    # the distributed backend's scaling needs mpiexec and PETSc (make setup-mpi): measured by its own command,
+    # benchmarks/mpi_scaling.py --write benchmarks/mpi_scaling.md, and carried over here as it was written
+    mpi = HERE / "mpi_scaling.md"
+    if mpi.exists():
+        lines += ["", "## Distributed backend (issue 12): PETSc/MPI scaling", "", mpi.read_text().strip(), ""]
     lines += ["", "![time against vertices](benchmarks/scaling.png)", ""]
     for k, dim in ((1, 2), (4, 3)):
         pts = sorted(((n + 1) ** dim, r["wall_time_s"]) for (e, n, m), r in by.items() if e == k and m == "newton")
