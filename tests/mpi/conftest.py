@@ -5,6 +5,7 @@ Every rank runs every test; the checks compare on rank 0 and broadcast the verdi
 fail together (a rank that failed alone would leave the others waiting in a collective)."""
 
 import os
+from pathlib import Path
 
 import pytest
 
@@ -22,12 +23,16 @@ def pytest_configure(config):
 
 
 def pytest_collection_modifyitems(config, items):
+    """Skip this folder's tests where petsc4py or mpi4py is missing -- only this folder's: the hook sees every
+    collected item, and marking them all once skipped the whole default suite on a machine without PETSc."""
     from mkgrid._optional import available
 
     if not (available("petsc4py") and available("mpi4py")):
         skip = pytest.mark.skip(reason="petsc4py and mpi4py are needed: make setup-mpi")
+        here = Path(__file__).resolve().parent
         for item in items:
-            item.add_marker(skip)
+            if here in Path(str(item.path)).resolve().parents:
+                item.add_marker(skip)
 
 
 @pytest.fixture(scope="session")
