@@ -69,6 +69,18 @@ def _layout(cells, offs):
     return _tables(tuple(int(c) for c in cells), offs.astype(np.int64).tobytes(), offs.shape)
 
 
+def _reflected_offsets(offs: np.ndarray, d: int):
+    """Each boundary state of a row (per axis: interior 0, lower face 1, upper face 2; ``state`` = the base-3
+    number) with the stencil offsets reflected into the grid there: the offsets' component along a face's normal
+    points inwards."""
+    for faces in product(range(3), repeat=d):
+        g = offs.copy()
+        for k, f in enumerate(faces):
+            if f:
+                g[:, k] = np.abs(g[:, k]) * (1 if f == 1 else -1)
+        yield sum(f * 3**k for k, f in enumerate(faces)), g
+
+
 @lru_cache(maxsize=16)
 def _tables(cells, offs_bytes, offs_shape):
     cells = np.array(cells, dtype=np.int64)
@@ -85,12 +97,7 @@ def _tables(cells, offs_bytes, offs_shape):
     first = np.zeros((n_states, n_off), dtype=np.bool_)
     order = np.zeros((n_states, n_off), dtype=np.int64)
     centre = np.zeros(n_states, dtype=np.int64)
-    for faces in product(range(3), repeat=d):
-        state = sum(f * 3**k for k, f in enumerate(faces))
-        g = offs.copy()
-        for k, f in enumerate(faces):
-            if f:
-                g[:, k] = np.abs(g[:, k]) * (1 if f == 1 else -1)
+    for state, g in _reflected_offsets(offs, d):
         rel = g @ strides
         uniq, first_j = np.unique(rel, return_index=True)
         count[state] = uniq.size
@@ -454,12 +461,7 @@ def _stencil_tables(d, offs_bytes, offs_shape):
     n_states, n_off = 3**d, offs.shape[0]
     cpos = np.zeros((n_states, n_off), dtype=np.int64)
     first = np.zeros((n_states, n_off), dtype=np.bool_)
-    for faces in product(range(3), repeat=d):
-        state = sum(f * 3**k for k, f in enumerate(faces))
-        g = offs.copy()
-        for k, f in enumerate(faces):
-            if f:
-                g[:, k] = np.abs(g[:, k]) * (1 if f == 1 else -1)
+    for state, g in _reflected_offsets(offs, d):
         full = np.zeros((n_off, 3), dtype=np.int64)
         full[:, 3 - d:] = g
         pos = np.searchsorted(codes, 9 * full[:, 0] + 3 * full[:, 1] + full[:, 2] + 13)

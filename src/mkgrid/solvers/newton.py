@@ -232,21 +232,29 @@ def _null_space_step(problem: Problem, st: State, opts, solver, rhs, rtol, carry
         y1, y2 = Y[:, 0], Y[:, 1]
         dk = -y1[problem.pin] / y2[problem.pin]
         return y1 + dk * y2, dk, carry
+    y1 = _krylov_step(problem, solver, K, M, rhs, rtol)
+    mean = float(np.mean(y1))
+    return y1 - mean, -NULL_SPACE_SHIFT * mean, carry
+
+
+def _krylov_step(problem: Problem, solver, K, M, rhs, rtol):
+    """Solve ``K y = rhs`` to ``rtol`` with the V-cycle built from ``M`` (``None``: from ``K``); where the Krylov
+    iteration on ``K`` fails, the monotone ``M`` gives the step.  Set-up and solve are timed on ``problem.timer``."""
     t = time.perf_counter()
     solve = solver.setup(K, preconditioner=M)
     problem.timer.setup += time.perf_counter() - t
     t = time.perf_counter()
     try:
-        y1 = solve(rhs, rtol=rtol)
+        y = solve(rhs, rtol=rtol)
     except LinearSolverError as e:
         if M is None:
             raise
         # the exact derivative is no M-matrix where the drift is strong: the monotone matrix still gives a step
         log.info("cells %s: the exact Newton matrix failed (%s); the monotone one instead", problem.grid.cells, e)
-        y1 = solver.setup(M)(rhs, rtol=rtol)
+        del solve, K  # the exact matrix's values go before the monotone one's V-cycle is built
+        y = solver.setup(M)(rhs, rtol=rtol)
     problem.timer.solve += time.perf_counter() - t
-    mean = float(np.mean(y1))
-    return y1 - mean, -NULL_SPACE_SHIFT * mean, carry
+    return y
 
 
 def _stencil_step(problem: Problem, st: State, solver, rhs, rtol):
@@ -258,18 +266,6 @@ def _stencil_step(problem: Problem, st: State, solver, rhs, rtol):
     older generation (measured at 128^3, Example 4: 1.45 kB per vertex at the peak before, see docs/method.md).
     Returns ``y`` (the solution of :math:`K_\varepsilon y = \kappa - \mu`, mean not yet removed).
     """
-    K, M = problem.newton_stencils(st, solver.stencil_buffer, shift=NULL_SPACE_SHIFT)
-    t = time.perf_counter()
-    solve = solver.setup(K, preconditioner=M)
-    problem.timer.setup += time.perf_counter() - t
-    t = time.perf_counter()
-    try:
-        y = solve(rhs, rtol=rtol)
-    except LinearSolverError as e:
-        if M is None:
-            raise
-        log.info("cells %s: the exact Newton matrix failed (%s); the monotone one instead", problem.grid.cells, e)
-        del solve, K
-        y = solver.setup(M)(rhs, rtol=rtol)
-    problem.timer.solve += time.perf_counter() - t
-    return y
+    # no reference to the matrices here: where K fails, _krylov_step lets its values go
+    return _krylov_step(problem, solver, *problem.newton_stencils(st, solver.stencil_buffer, shift=NULL_SPACE_SHIFT),
+                        rhs, rtol)
