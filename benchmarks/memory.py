@@ -13,10 +13,11 @@ import argparse
 import datetime as dt
 import json
 import os
-import platform
 import subprocess
 import sys
 from pathlib import Path
+
+from run import machine  # benchmarks/run.py: one description of the machine
 
 HERE = Path(__file__).resolve().parent
 
@@ -92,18 +93,6 @@ def child(code: str, n: int, timeout: float) -> dict:
     if out.returncode != 0:
         raise RuntimeError(f"n={n}: {out.stderr.strip().splitlines()[-1] if out.stderr.strip() else out.returncode}")
     return json.loads(out.stdout.strip().splitlines()[-1])
-
-
-def machine() -> str:
-    model = ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{os.cpu_count()} cores (nproc), {model or platform.processor()}, {platform.python_version()}"
 
 
 def measure(sizes, timeout: float, traced: bool = True) -> dict:

@@ -87,12 +87,19 @@ def test_normalized_has_unit_mass():
     assert unit.normalized().scale == pytest.approx(unit.scale, rel=1e-12)
 
 
-def test_unconverged_quadrature_warns():
+def test_step_without_breakpoint_converges_and_a_disc_does_not():
+    """A step at x = 1/3 with no breakpoint declared: the adaptive quadrature halves only the boxes across it and
+    reaches the exact mass 5/3 within its estimate; a disc's curved edge cannot be resolved by halving boxes
+    within the evaluation budget, so its mass warns and says it did not converge (its value still near pi r^2)."""
     dens = Density(lambda x, y: np.where(x < 1 / 3, 1.0, 2.0) + 0 * y, 2, name="step")
-    with pytest.warns(MassQuadratureWarning, match="step"):
-        r = dens.mass()
+    r = dens.mass()
+    assert r.converged
+    assert abs(r.mass - 5 / 3) / (5 / 3) <= max(r.relative_error_estimate, 1e-14)
+    disc = Density(lambda x, y: 1.0 + ((x - 0.4) ** 2 + (y - 0.55) ** 2 < 0.09), 2, name="disc")
+    with pytest.warns(MassQuadratureWarning, match="disc"):
+        r = disc.mass()
     assert not r.converged
-    assert r.mass == pytest.approx(5 / 3, rel=1e-3)
+    assert r.mass == pytest.approx(1 + np.pi * 0.09, rel=1e-4)
 
 
 def test_nonpositive_density_named_at_location():
@@ -202,16 +209,40 @@ def test_example_gradients_match_central_differences(number):
     assert np.max(np.abs(g - fd)) < 1e-7 * np.max(np.abs(fd))
 
 
-def test_example_6_keeps_finite_differences():
-    """The 3-D spiral jumps across the line x = 0.7, y = 0.5 (its angle ignores z): its gradient is unbounded
-    there, and the Newton drift keeps the bounded quarter-cell differences."""
-    assert not example(6).density.has_gradient
+def test_example_6_gradient_matches_differences_off_its_singular_line_and_is_tapered_on_it():
+    """The 3-D spiral has no limit at the line x = 0.7, y = 0.5 (its angle ignores z), where its gradient grows like
+    1/distance: away from the line the exact gradient equals central differences of the density; within
+    SPIRAL_LINE_TAPER of it, the gradient is scaled by distance / taper (so bounded), and zero on it."""
+    from mkgrid.examples import SPIRAL_LINE_TAPER, _spiral3_gradient
+
+    dens = example(6).density
+    assert dens.has_gradient
+    rng = np.random.default_rng(6)
+    p = rng.uniform(-0.2, 1.2, (4000, 3))
+    p[:40, :2] = (0.7, 0.5) + rng.uniform(-0.05, 0.05, (40, 2))  # close to the line, outside the taper
+    dist = np.hypot(p[:, 0] - 0.7, p[:, 1] - 0.5)
+    p = p[dist > 20 * SPIRAL_LINE_TAPER]
+    eps = 1e-7
+    fd = np.stack([(dens(p + eps * e) - dens(p - eps * e)) / (2 * eps) for e in np.eye(3)], axis=-1)
+    g = dens.gradient(p)
+    assert np.max(np.abs(g - fd) / (1 + np.abs(fd))) < 1e-6
+    # inside the taper: the exact gradient (from a point just outside, along the same ray) times distance / taper
+    direction = np.array([0.6, 0.8, 0.0])
+    centre = np.array([0.7, 0.5, 0.55])
+    near = centre + 0.25 * SPIRAL_LINE_TAPER * direction
+    fd_near = np.array([(dens(near + 1e-9 * e) - dens(near - 1e-9 * e)) / 2e-9 for e in np.eye(3)])
+    assert np.allclose(_spiral3_gradient(near[None])[0], 0.25 * fd_near, rtol=1e-4, atol=1e-6 * np.abs(fd_near).max())
+    assert np.all(_spiral3_gradient(centre[None]) == 0.0)
+    ring = centre + SPIRAL_LINE_TAPER * np.stack([np.cos(t := np.linspace(0, 2 * np.pi, 50)), np.sin(t),
+                                                  0 * t], axis=-1) * np.linspace(1e-6, 1, 50)[:, None]
+    assert np.all(np.isfinite(_spiral3_gradient(ring)))
+    assert np.max(np.abs(_spiral3_gradient(ring))) < 100 / SPIRAL_LINE_TAPER
 
 
 def test_quadrature_levels_from_four_panels_and_their_cached_nodes():
     """2-D starts at 4 panels of 10 Gauss points per axis: a smooth density ends after 40^2 + 80^2 evaluations
-    with the 8-panel value (its error far below the estimate), one that needs finer panels goes on doubling to
-    the same finest level as before (256 panels); the cached nodes are read-only."""
+    with the 8-panel value (its error far below the estimate), one that needs finer panels goes on refining; the
+    cached nodes of the first two rounds are read-only."""
     from mkgrid import density as density_module
 
     r = gauss_legendre_mass(lambda x, y: np.exp(x + 2 * y), 2)
@@ -222,9 +253,9 @@ def test_quadrature_levels_from_four_panels_and_their_cached_nodes():
     # the exact mass (the Gaussian lies well inside the square): 1 + pi * 1e-4
     assert narrow.converged and narrow.mass == pytest.approx(1 + np.pi * 1e-4, rel=1e-9)
     assert narrow.evaluations > 40**2 + 80**2
-    nodes, weights, mesh, W = density_module._level(4, ((), ()), ((0.0, 1.0), (0.0, 1.0)), 10)
-    assert mesh[0].shape == (40, 40) and not mesh[0].flags.writeable and not W.flags.writeable
-    assert W.sum() == pytest.approx(1.0, rel=1e-14)
+    (_, _, coords), (_, _, c_coords), _ = density_module._first_split(4, ((), ()), ((0.0, 1.0), (0.0, 1.0)), 10)
+    assert coords[0].shape[0] == 16 and c_coords[0].shape[0] == 64  # boxes: 4^2, then their halves, 8^2
+    assert all(not a.flags.writeable for a in (*coords, *c_coords))
 
 
 @pytest.mark.parametrize("bad, kind", [(np.nan, "not finite"), (np.inf, "not finite"), (-np.inf, "not finite"),

@@ -398,13 +398,16 @@ def _fill_data(cells, slot, first, weights, indptr, diagonal, controls, drift, h
 _SCHEMES = ("upwind", "hybrid", "central")
 
 
-def operator_data(cells, offs, indptr, diagonal, controls, hs, drift=None, scheme="upwind", shift=0.0, pin=None):
+def operator_data(cells, offs, indptr, diagonal, controls, hs, drift=None, scheme="upwind", shift=0.0, pin=None,
+                  out=None):
     """CSR values of :math:`L_A` (+ drift) + ``shift`` on the diagonal, the diagonal of row ``pin`` doubled.
 
     ``controls`` is ``(n, d, d)``, ``drift`` ``(n, d)`` or ``None``, ``hs`` the
     per-axis spacing (float array); ``indptr`` and ``diagonal`` those of
     :func:`structure`.  ``scheme`` is read only with a drift (as
-    :func:`~mkgrid.stencils.operator_coefficients` does).
+    :func:`~mkgrid.stencils.operator_coefficients` does).  ``out``: a float
+    array of ``indptr[-1]`` values to write them into (every entry is written),
+    else a new one.
     """
     cells, n, (_, _, slot, first, _, _, weights) = _layout(cells, offs)
     d = cells.size
@@ -429,7 +432,9 @@ def operator_data(cells, offs, indptr, diagonal, controls, hs, drift=None, schem
     pin = -1 if pin is None else int(pin)
     if not -1 <= pin < n:
         raise ValueError(f"pin must be a row index in [0, {n}), got {pin}")
-    data = np.empty(int(indptr[-1]))
+    if out is not None and (out.shape != (int(indptr[-1]),) or out.dtype != np.float64 or not out.flags.c_contiguous):
+        raise ValueError(f"out must be a contiguous float array of {int(indptr[-1])} values")
+    data = np.empty(int(indptr[-1])) if out is None else out
     _fill_data(cells, slot, first, weights, indptr, diagonal, controls, drift, drift.shape[0] == n,
                _SCHEMES.index(scheme) if drift.shape[0] == n else 0, inv_pair, hk2, two_h, hs, float(shift), pin, data)
     return data

@@ -49,6 +49,8 @@ One evaluation calls the density twice (the vertices; every Gauss point of
 every screened vertex at once) and one linearisation once (the vertices and
 the Gauss points, each with its ``2d`` shifted copies for the differences),
 whatever the grid: on small grids the calls, not the arithmetic, are the cost.
+On large point sets a call is split into cache-sized chunks, evaluated on
+numba's threads for a ``thread_safe`` density (:mod:`mkgrid._pointwise`).
 Where numba is installed the screening, the Gauss points, the blend and the
 linearisation run compiled (:mod:`mkgrid._evaluate`, the same arithmetic as
 the NumPy code here, which stays the tested reference).
@@ -62,6 +64,7 @@ from itertools import product
 
 import numpy as np
 
+from . import _pointwise
 from .grid import Grid, reflect_into_box
 from .stencils import hessian, reflect_pad
 
@@ -111,38 +114,91 @@ def extended_density(density, points: np.ndarray, bounds=None) -> np.ndarray:
     return density(points if _all_inside(points, lower, upper) else reflect_into_box(points, lower, upper))
 
 
+#: shifted points per chunk of :func:`extended_gradient` (``2d`` per point): one cache-sized call of the
+#: density, below its own chunking threshold
+GRADIENT_CHUNK = _pointwise.CHUNK
+
+
 def extended_gradient(density, points: np.ndarray, step, bounds=None) -> np.ndarray:
     """∇ρ′ of the reflected extension: ∇ρ′ at the reflected point, its sign flipped per reflection.
 
     ∇ρ′ is the density's own ``gradient`` where it has one, else central
     differences with ``step`` (one per axis, or one number) inside the box,
     one-sided within ``step`` of a face (a difference across the face would
-    see the kink of the extension).  The ``2d`` shifted copies of the points
-    are evaluated in one call of the density.  ``bounds`` as for :func:`extended_density`.
+    see the kink of the extension).  ``bounds`` as for :func:`extended_density`.
+
+    Without the density's own gradient the points are taken in chunks of
+    :data:`GRADIENT_CHUNK` ``/ 2d``: each chunk's ``2d`` shifted copies are evaluated
+    in one call of the density, the chunks on several threads where the
+    density is ``thread_safe`` (:func:`mkgrid._pointwise.map_chunks`).  The
+    values are those of one call on all the points, to the last bit, for a
+    pointwise density; the work memory is that of a chunk, not the
+    ``2d * d`` floats per point of all the shifted copies (2.4 GB at 256³).
+    The exact gradient of a ``thread_safe`` density is evaluated in chunks
+    too, on :data:`mkgrid._pointwise.THRESHOLD` points or more.
     """
     lower, upper = _bounds(density) if bounds is None else bounds
-    if _all_inside(points, lower, upper):
-        inside, sign = points, 1.0
-    else:
-        inside = reflect_into_box(points, lower, upper)
-        # the reflection across a face flips the normal derivative; points on the box (faces included) keep theirs
-        in_box = (points >= lower) & (points <= upper)
-        sign = np.where(in_box | (np.mod(np.floor((points - lower) / (upper - lower)), 2.0) == 0.0), 1.0, -1.0)
-    if getattr(density, "has_gradient", False):
-        return sign * density.gradient(inside)
     d = points.shape[-1]
+    safe = getattr(density, "thread_safe", False)
+    if getattr(density, "has_gradient", False):
+        if points.size < d * _pointwise.THRESHOLD or not safe:
+            if _all_inside(points, lower, upper):
+                return 1.0 * density.gradient(points)
+            return _reflection_sign(points, lower, upper) * density.gradient(reflect_into_box(points, lower, upper))
+        return _chunked_gradient(density, points, lower, upper)
     steps = np.broadcast_to(np.asarray(step, dtype=float), (d,))
-    # shifted[0, k] = inside moved up along axis k (not past the face), shifted[1, k] down
-    shifted = np.empty((2, d) + inside.shape)
-    shifted[...] = inside
-    for k in range(d):
-        shifted[0, k, ..., k] = np.minimum(inside[..., k] + steps[k], upper[k])
-        shifted[1, k, ..., k] = np.maximum(inside[..., k] - steps[k], lower[k])
-    values = density(shifted)
-    out = np.empty(points.shape)
-    for k in range(d):
-        out[..., k] = (values[0, k] - values[1, k]) / (shifted[0, k, ..., k] - shifted[1, k, ..., k])
-    return sign * out
+    flat = points.reshape(-1, d)
+    out = np.empty(flat.shape)
+    reflect = not _all_inside(points, lower, upper)
+
+    def chunk(start: int, stop: int) -> None:
+        part = flat[start:stop]
+        inside = reflect_into_box(part, lower, upper) if reflect else part
+        # shifted[0, k] = inside moved up along axis k (not past the face), shifted[1, k] down
+        shifted = np.empty((2, d) + inside.shape)
+        shifted[...] = inside
+        for k in range(d):
+            shifted[0, k, :, k] = np.minimum(inside[:, k] + steps[k], upper[k])
+            shifted[1, k, :, k] = np.maximum(inside[:, k] - steps[k], lower[k])
+        values = density(shifted)
+        res = out[start:stop]
+        for k in range(d):
+            res[:, k] = (values[0, k] - values[1, k]) / (shifted[0, k, :, k] - shifted[1, k, :, k])
+        if reflect:
+            res *= _reflection_sign(part, lower, upper)
+
+    n, size = flat.shape[0], max(1, GRADIENT_CHUNK // (2 * d))
+    # numba's thread count costs 11 us to ask: only where there are chunks to share
+    workers = _pointwise.threads() if n > size and safe else 1
+    _pointwise.map_chunks(chunk, n, chunk=size, workers=workers)
+    return out.reshape(points.shape)
+
+
+def _chunked_gradient(density, points: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """The exact-gradient branch of :func:`extended_gradient` for a ``thread_safe`` density, in chunks of
+    :data:`mkgrid._pointwise.CHUNK` points on numba's threads: the same values as one call."""
+    d = points.shape[-1]
+    flat = points.reshape(-1, d)
+    out = np.empty(flat.shape)
+    reflect = not _all_inside(points, lower, upper)
+
+    def chunk(start: int, stop: int) -> None:
+        part = flat[start:stop]
+        if reflect:
+            out[start:stop] = _reflection_sign(part, lower, upper) * density.gradient(reflect_into_box(part, lower,
+                                                                                                      upper))
+        else:
+            out[start:stop] = density.gradient(part)
+
+    _pointwise.map_chunks(chunk, flat.shape[0], workers=_pointwise.threads())
+    return out.reshape(points.shape)
+
+
+def _reflection_sign(points: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """Per point and axis -1 where the reflection into the box flips the derivative along the axis, else 1."""
+    # points on the box (faces included) keep their sign
+    in_box = (points >= lower) & (points <= upper)
+    return np.where(in_box | (np.mod(np.floor((points - lower) / (upper - lower)), 2.0) == 0.0), 1.0, -1.0)
 
 
 def central_hessian(diag: np.ndarray, cross_plus: np.ndarray, cross_minus: np.ndarray) -> np.ndarray:

@@ -4,13 +4,22 @@ A :class:`Density` wraps a vectorised function of the coordinates.  Before a
 solve it is scaled to mean one over the solve's box (:meth:`Density.normalized`):
 the computational density is :math:`\rho = 1` on the box :math:`\Omega`, and
 mass balance (2.2) needs :math:`\int_\Omega \rho' = |\Omega|`.  The mass is
-computed by composite tensor Gauss-Legendre quadrature, doubling the number of
-panels until two successive values agree to ``rtol`` (default ``1e-8``).  That
-last difference is the error estimate of the coarser value; the finer one is
-kept, so the relative error is below ``1e-8``.  Panels are graded
-geometrically towards declared ``breakpoints`` where the density is not
-smooth.  A density whose mass is known (``known_mass``: analytically, or
-exactly for an interpolant of samples) skips the quadrature.
+computed by locally adaptive tensor Gauss-Legendre cubature
+(:func:`gauss_legendre_mass`): the box is cut into 4 panels per axis and at the
+declared ``breakpoints`` (planes where the density may jump or kink); each box
+carries a rule of 10 points per axis.  Each round halves, in one batch of
+evaluations, the boxes of largest error estimate, along the axes where the
+Legendre coefficients of the box's values show unresolved variation (a density
+singular along a line parallel to z is halved in x and y only).  The change
+between a box's value and its children's sum estimates the error; the
+children's values are kept, so the estimate is of the coarser value, scaled
+by how much the children's highest coefficients contracted.  It ends when the
+estimates sum to ``rtol`` (default ``1e-8``) times the mass, or, unconverged,
+after a budget of evaluations.  A smooth density ends after the first split
+(Example 1: 40² + 80² = 8000 evaluations); a density with a line or surface of
+non-smoothness refines only near it.  A density whose mass is known
+(``known_mass``: analytically, or exactly for an interpolant of samples) skips
+the quadrature.
 
 A density has a ``box``: the box it is defined on (samples, images) or
 ``None`` for a formula, defined wherever it is evaluated; :meth:`Density.on_box`
@@ -28,6 +37,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from . import _pointwise
 from .errors import InputError, MassQuadratureWarning
 from .grid import as_box
 
@@ -46,18 +56,11 @@ class MassResult:
     converged: bool
 
 
-def _panel_edges(panels: int, breakpoints: Sequence[float], grading: float = 0.2, layers: int = 10,
-                 interval=(0.0, 1.0)) -> np.ndarray:
+def _panel_edges(panels: int, breakpoints: Sequence[float], interval=(0.0, 1.0)) -> np.ndarray:
+    """The edges of ``panels`` equal panels of ``interval``, with the ``breakpoints`` inside it added."""
     lo, hi = interval
     edges = set(np.linspace(lo, hi, panels + 1).tolist())
-    width = (hi - lo) / panels
-    for b in breakpoints:
-        if lo < b < hi:
-            edges.add(float(b))
-        for j in range(1, layers + 1):
-            for e in (b - width * grading**j, b + width * grading**j):
-                if lo < e < hi:
-                    edges.add(e)
+    edges.update(float(b) for b in breakpoints if lo < b < hi)
     return np.array(sorted(edges))
 
 
@@ -69,98 +72,261 @@ def _gauss_legendre(order: int) -> tuple[np.ndarray, np.ndarray]:
     return t, w
 
 
-def _nodes(edges: np.ndarray, order: int):
+@lru_cache(maxsize=8)
+def _rule(order: int, dim: int):
+    """The tensor Gauss-Legendre rule of ``order`` points per axis on :math:`[0, 1]^d`, read-only:
+    ``(nodes, weights, tail, others)``.
+
+    ``nodes`` is ``(d, order**d)`` (the tensor index in C order), ``weights`` ``(order**d,)``; ``tail`` maps the
+    values along one axis, ``(order,)``, to the Legendre coefficients of degrees ``order - 2`` and ``order - 1`` of
+    their interpolant; ``others`` ``(order**(d-1),)`` are the weights of the remaining axes (a mean).
+    """
     t, w = _gauss_legendre(order)
-    a, b = edges[:-1, None], edges[1:, None]
-    x = (0.5 * (b - a) * t + 0.5 * (a + b)).ravel()
-    wx = (0.5 * (b - a) * w).ravel()
-    return x, wx
+    t01, w01 = 0.5 * (t + 1.0), 0.5 * w
+    nodes = np.stack([m.ravel() for m in np.meshgrid(*[t01] * dim, indexing="ij")])
+    weights = np.ones(1)
+    for _ in range(dim):
+        weights = np.multiply.outer(weights, w01).ravel()
+    degrees = np.arange(order - 2, order)
+    # the discrete Legendre transform c_n = (n + 1/2) sum_j w_j P_n(t_j) f(t_j): exact for degree < order
+    tail = w[:, None] * np.polynomial.legendre.legvander(t, order - 1)[:, degrees] * (degrees + 0.5)
+    out = (nodes, weights, tail, weights[:order ** (dim - 1)] / w01[0])
+    for a in out:
+        a.setflags(write=False)
+    return out
 
 
-#: a level's tensor mesh and weights are kept (read-only, :func:`_level`) up to this many nodes: the mass of every
-#: frame of :func:`mkgrid.follow` and of each solve evaluates the same levels
-_CACHED_NODES = 200_000
+def _nodes(lo: np.ndarray, width: np.ndarray, order: int) -> list[np.ndarray]:
+    """The coordinates ``(n, order**d)`` per axis of the Gauss points of the boxes ``lo + width * [0, 1]^d``."""
+    nodes = _rule(order, lo.shape[1])[0]
+    return [lo[:, k, None] + width[:, k, None] * nodes[k] for k in range(lo.shape[1])]
+
+
+def _indicators(vals: np.ndarray, order: int, dim: int) -> np.ndarray:
+    """Per box and axis ``(n, d)``: the mean over the other axes of the two highest Legendre coefficients' sizes
+    along the axis, for the boxes' values ``vals`` ``(n, order**d)`` at their Gauss points."""
+    _, _, tail, others = _rule(order, dim)
+    n = vals.shape[0]
+    out = np.empty((n, dim))
+    for k in range(dim):
+        # (n * order**k, order, order**(d-1-k)): axis k in the middle, contracted without a transposed copy
+        C = np.abs(np.matmul(tail.T, vals.reshape(n * order**k, order, -1)))
+        out[:, k] = (C[:, 0] + C[:, 1]).reshape(n, -1) @ others
+    return out
+
+
+#: points per call of the density in the mass quadrature: one call per round over all the boxes it refines, in
+#: pieces of this size to bound the memory (a few arrays of 12 MB)
+_CHUNK = 1_500_000
+
+
+def _integrate_boxes(fn, lo: np.ndarray, width: np.ndarray, order: int, check, coords=None, lazy=False):
+    """The integrals ``(n,)`` over the boxes ``lo + width * [0, 1]^d`` and their indicators ``(n, d)`` times the
+    volume (:func:`_indicators`), every value checked by ``check`` (``coords``: the boxes' :func:`_nodes`, given
+    when they fit one chunk); ``lazy``: the indicators as a function computing them from the kept values."""
+    n, dim = lo.shape
+    weights = _rule(order, dim)[1]
+    vol = np.prod(width, axis=1)
+    integrals, indicators, kept = np.empty(n), np.empty((n, dim)), []
+    step = max(1, _CHUNK // weights.size)
+    for s in range(0, n, step):
+        part = slice(s, min(n, s + step))
+        if coords is None or n > step:
+            coords = _nodes(lo[part], width[part], order)
+        vals = fn(*coords)
+        if vals.shape != coords[0].shape:
+            vals = np.broadcast_to(vals, coords[0].shape)
+        check(vals, coords)
+        integrals[part] = (vals @ weights) * vol[part]
+        if lazy:
+            kept.append(vals)
+        else:
+            indicators[part] = _indicators(vals, order, dim) * vol[part, None]
+    if lazy:
+        return integrals, lambda: _indicators(np.concatenate(kept), order, dim) * vol[:, None]
+    return integrals, indicators
 
 
 @lru_cache(maxsize=32)
-def _level(panels: int, breakpoints: tuple, box: tuple, order: int):
-    """The nodes and weights of one level: ``(nodes, weights, mesh, W)``, per axis and, for a tensor grid of at
-    most :data:`_CACHED_NODES` nodes, its mesh and weight tensor (else ``None``), all read-only."""
-    grids = [_nodes(_panel_edges(panels, breakpoints[k], interval=box[k]), order) for k in range(len(box))]
-    nodes = [g[0] for g in grids]
-    weights = [g[1] for g in grids]
-    mesh = W = None
-    if np.prod([len(x) for x in nodes]) <= _CACHED_NODES:
-        mesh = list(np.meshgrid(*nodes, indexing="ij"))
-        W = weights[0]
-        for k in range(1, len(nodes)):
-            W = np.multiply.outer(W, weights[k])
-    for a in [*nodes, *weights, *(mesh or ()), *(() if W is None else (W,))]:
+def _partition(panels: int, breakpoints: tuple, box: tuple):
+    """The initial boxes ``(lo, width)`` ``(n, d)`` of the mass quadrature, and per axis the width below which a
+    box is not halved (its halves would not differ in floating point), read-only: every frame of
+    :func:`mkgrid.follow` and every solve on one box starts from the same."""
+    edges = [_panel_edges(panels, breakpoints[k], box[k]) for k in range(len(box))]
+    lo = np.stack([m.ravel() for m in np.meshgrid(*[e[:-1] for e in edges], indexing="ij")], axis=1)
+    width = np.stack([m.ravel() for m in np.meshgrid(*[np.diff(e) for e in edges], indexing="ij")], axis=1)
+    shortest = 64 * np.finfo(float).eps * np.array([max(abs(a), abs(b)) for a, b in box])
+    for a in (lo, width, shortest):
         a.setflags(write=False)
-    return nodes, weights, mesh, W
+    return lo, width, shortest
 
 
-def _checked_sum(fn, mesh, w, check) -> float:
-    """``sum(fn(*mesh) * w)``, the values checked by ``check``."""
-    vals = np.broadcast_to(fn(*mesh), mesh[0].shape)
-    check(vals, mesh)
-    return float(np.sum(vals * w))
+@lru_cache(maxsize=32)
+def _first_split(panels: int, breakpoints: tuple, box: tuple, order: int):
+    """The initial boxes and their halves along every axis, each as ``(lo, width, coords)``, and the halves'
+    ``parent``, read-only; ``coords`` (:func:`_nodes`) only where the halves have at most :data:`_CACHED_NODES`
+    nodes, else ``None``."""
+    lo, width, _ = _partition(panels, breakpoints, box)
+    c_lo, c_width, parent = _children(lo, width, np.ones(lo.shape, dtype=bool))
+    small = c_lo.shape[0] * order ** lo.shape[1] <= _CACHED_NODES
+    coords = _nodes(lo, width, order) if small else None
+    c_coords = _nodes(c_lo, c_width, order) if small else None
+    for a in (c_lo, c_width, parent, *(coords or ()), *(c_coords or ())):
+        a.setflags(write=False)
+    return (lo, width, coords), (c_lo, c_width, c_coords), parent
 
 
-def _tensor_integral(fn, nodes, weights, check, mesh=None, W=None):
-    """Integrate ``fn`` over the tensor grid (with ``mesh`` and ``W`` given: in one piece), else in slabs along
-    the first axis."""
-    if mesh is not None:
-        return _checked_sum(fn, mesh, W, check)
-    d = len(nodes)
-    total = 0.0
-    step = max(1, int(2e6 // max(1, np.prod([len(n) for n in nodes[1:]]))))
-    for s in range(0, len(nodes[0]), step):
-        coords = [nodes[0][s:s + step]] + list(nodes[1:])
-        mesh = np.meshgrid(*coords, indexing="ij")
-        w = weights[0][s:s + step]
-        for k in range(1, d):
-            w = np.multiply.outer(w, weights[k])
-        total += _checked_sum(fn, mesh, w, check)
-    return total
+#: the nodes of the first two rounds are kept (:func:`_first_split`) up to this many: every frame of
+#: :func:`mkgrid.follow` and every solve evaluates the same
+_CACHED_NODES = 200_000
 
 
-#: panels per axis of the first level: in 2-D 4 (40^2 nodes), whose comparison with 8 panels (80^2) ends the
-#: quadrature for smooth densities (Examples 1, the moving bump of benchmarks/follow.py: agreeing to 1e-12,
-#: 8000 evaluations in all instead of 32,000 from 8 panels, 0.7 against 1.5 ms); a density that needs more
-#: panels costs one level of 1600 nodes more (5 % or less); 3-D 4 (40^3)
+def _children(lo: np.ndarray, width: np.ndarray, axes: np.ndarray):
+    """The halves of the boxes ``lo, width`` ``(n, d)`` along their ``axes`` (``(n, d)`` bool), ``2**axes.sum()``
+    per box: ``(lo, width, parent)``, ``parent`` the index of each child's box."""
+    dim = lo.shape[1]
+    corners = (np.arange(2**dim)[:, None] >> np.arange(dim)) & 1  # (2^d, d): upper half along the axes set
+    parent, corner = np.nonzero(~np.any(corners[None] & ~axes[:, None], axis=2))
+    half = np.where(axes, 0.5 * width, width)[parent]
+    return lo[parent] + corners[corner] * half, half, parent
+
+
+#: masses kept per density (and its copies on boxes): one per box it was solved on
+_MASS_CACHE_SIZE = 8
+
+#: panels per axis of the initial partition (cut at the breakpoints): 4, 40 Gauss points per axis.  Example 1 ends
+#: after the first split (6400 evaluations, 1600 less than the two uniform levels of 4 and 8 panels before)
 START_PANELS = {2: 4, 3: 4}
+
+#: evaluations after which the quadrature stops unconverged (the uniform levels it replaces stopped after about
+#: 9 M in 2-D, 37 M in 3-D)
+MAX_EVALUATIONS = {2: 8_000_000, 3: 16_000_000}
+
+#: a box is halved along the axes whose indicator is at least this share of its largest: a line singularity
+#: along z is refined in x and y only
+SPLIT_SHARE = 0.3
+
+#: each round halves the boxes of largest error estimate until the others' estimates sum to at most this share
+#: of the tolerance
+KEEP_SHARE = 0.5
+
+#: the children's error estimate is their family's change times the contraction of their indicators, at least
+#: this share of it
+MIN_CONTRACTION = 0.01
 
 
 def gauss_legendre_mass(fn, dim, *, breakpoints=None, rtol=1e-8, order=10, start_panels=None,
-                        max_level=None, check=None, box=None) -> MassResult:
-    r"""Mass :math:`\int_{\Omega}\rho'` over the box (default :math:`[0,1]^d`) by composite Gauss-Legendre quadrature.
+                        max_evaluations=None, check=None, box=None) -> MassResult:
+    r"""Mass :math:`\int_{\Omega}\rho'` over the box (default :math:`[0,1]^d`) by adaptive tensor Gauss-Legendre
+    cubature.
 
-    The panel count doubles (from :data:`START_PANELS`) until successive values agree to ``rtol``; the last
-    difference is reported as the error estimate and the finer value kept.
+    Parameters
+    ----------
+    fn : callable
+        ``fn(x, y[, z])`` on coordinate arrays of one shape, vectorised.
+    dim : int
+        2 or 3.
+    breakpoints : sequence of sequences of float, optional
+        Per axis, coordinates where the density may jump or kink: the initial boxes are cut there.
+    rtol : float
+        The relative error asked: the boxes' error estimates sum to at most ``rtol`` times the mass.
+    order : int
+        Gauss points per axis and box.
+    start_panels : int, optional
+        Panels per axis of the initial partition (default :data:`START_PANELS`).
+    max_evaluations : int, optional
+        The budget of evaluations (default :data:`MAX_EVALUATIONS`); past it the result is not converged.
+    check : callable, optional
+        ``check(values, coordinates)``, called with every batch of values (it raises on a bad one).
+    box : sequence of (low, high), optional
+        The box (default the unit box).
+
+    Returns
+    -------
+    MassResult
+        The mass, the relative error estimate, the evaluations, and whether the estimate met ``rtol``.
+
+    Notes
+    -----
+    The initial boxes, ``start_panels`` equal panels per axis cut at the ``breakpoints``, carry a tensor
+    Gauss-Legendre rule of ``order`` points per axis.  Per box and axis an indicator measures the two highest
+    Legendre coefficients along that axis of the interpolant of the box's values (no extra evaluations).  Each
+    round halves the boxes of largest error estimate (an initial box's is unknown) along the axes whose indicator
+    is at least :data:`SPLIT_SHARE` of the box's largest, and evaluates all their children in batches of
+    :data:`_CHUNK` points.  The change ``|Q_box - sum Q_children|`` estimates the error of the box's value, the
+    children's values are kept: that change, scaled up by the share of the indicators on the axes not halved,
+    times the contraction of the indicators from box to children (between :data:`MIN_CONTRACTION` and one: for an
+    analytic density the error falls as its square, at a jump, kink or direction-dependent line it stays near one),
+    is the children's estimate, shared in proportion to their indicators.  It ends when the estimates sum to
+    ``rtol`` times the mass, or unconverged past ``max_evaluations`` (or when no box can be halved in floating
+    point).
     """
     breakpoints = tuple(tuple(float(b) for b in bp) for bp in (breakpoints or [()] * dim))
     box = tuple(tuple(float(x) for x in side) for side in as_box(box, dim))
     panels = start_panels or START_PANELS.get(dim, 4)
-    max_level = max_level if max_level is not None else (6 if dim == 2 else 3)
-    check = check or (lambda vals, mesh: None)
-    previous, evaluations = None, 0
-    for level in range(max_level + 1):
-        nodes, weights, mesh, W = _level(panels, breakpoints, box, order)
-        value = _tensor_integral(fn, nodes, weights, check, mesh, W)
-        evaluations += int(np.prod([len(n) for n in nodes]))
-        if not (np.isfinite(value) and value > np.finfo(float).tiny):
-            raise InputError(f"the density's mass is {value!r}: it must be a positive normal number (a density "
-                             f"below about 1e-300, or overflowing, cannot be scaled to unit mass)")
-        if previous is not None:
-            err = abs(value - previous) / abs(value)
-            log.debug("mass quadrature level %d: %.15g (change %.2e)", level, value, err)
-            if err < rtol:
-                return MassResult(value, err, evaluations, True)
-        previous = value
-        panels *= 2
-    return MassResult(value, err, evaluations, False)
+    budget = max_evaluations if max_evaluations is not None else MAX_EVALUATIONS.get(dim, 16_000_000)
+    check = check or (lambda vals, coords: None)
+    per_box = order**dim
+    _, _, shortest = _partition(panels, breakpoints, box)
+    (lo, width, coords), (c_lo, c_width, c_coords), parent = _first_split(panels, breakpoints, box, order)
+    # the first round halves every initial box along every axis: for a smooth density its change meets the
+    # tolerance at once, and the fast path below skips the bookkeeping of the boxes
+    value, ind = _integrate_boxes(fn, lo, width, order, check, coords, lazy=True)
+    c_value, c_ind = _integrate_boxes(fn, c_lo, c_width, order, check, c_coords, lazy=True)
+    evaluations = (value.size + c_value.size) * per_box
+    change = np.abs(value - np.bincount(parent, weights=c_value, minlength=value.size))
+    total, estimate = float(np.sum(c_value)), float(np.sum(change))
+    if np.isfinite(total) and total > np.finfo(float).tiny and estimate <= rtol * total:
+        return MassResult(total, estimate / total, evaluations, True)
+    ind, c_ind = ind(), c_ind()
+    err = np.zeros(0)
+    chosen, axes, rounds = np.arange(value.size), np.ones(lo.shape, dtype=bool), 1
+    while True:
+        # the round's families: the chosen boxes, now replaced by their children
+        m = chosen.size
+        p_tail = ind[chosen].sum(axis=1)
+        halved = np.sum(ind[chosen], axis=1, where=axes)
+        change = np.abs(value[chosen] - np.bincount(parent, weights=c_value, minlength=m))
+        # the change shows the error along the halved axes: add the share of the others by their indicators
+        change *= np.where(halved > 0, p_tail / np.where(halved > 0, halved, 1.0), 1.0)
+        c_tail = c_ind.sum(axis=1)
+        family = np.bincount(parent, weights=c_tail, minlength=m)
+        contraction = np.clip(family / np.where(p_tail > 0, p_tail, 1.0), MIN_CONTRACTION, 1.0)
+        share = np.where(family[parent] > 0, c_tail / np.where(family > 0, family, 1.0)[parent],
+                         1.0 / np.bincount(parent, minlength=m)[parent])
+        keep = np.ones(value.size, dtype=bool)
+        keep[chosen] = False
+        if err.size == 0:
+            err = np.zeros(value.size)
+        lo, width = np.concatenate([lo[keep], c_lo]), np.concatenate([width[keep], c_width])
+        value, ind = np.concatenate([value[keep], c_value]), np.concatenate([ind[keep], c_ind])
+        err = np.concatenate([err[keep], (change * contraction)[parent] * share])
 
+        total = float(np.sum(value))
+        if not (np.isfinite(total) and total > np.finfo(float).tiny):
+            raise InputError(f"the density's mass is {total!r}: it must be a positive normal number (a density "
+                             f"below about 1e-300, or overflowing, cannot be scaled to unit mass)")
+        estimate, tol = float(np.sum(err)), rtol * total
+        log.debug("mass quadrature round %d: %.15g (estimate %.2e, %d boxes, %d evaluations)", rounds, total,
+                  estimate, value.size, evaluations)
+        if estimate <= tol:
+            return MassResult(total, estimate / total, evaluations, True)
+        by_error = np.argsort(-err, kind="stable")
+        rest = np.cumsum(err[by_error][::-1])[::-1]  # rest[i]: the estimates of by_error[i:]
+        chosen = by_error[:max(1, int(np.searchsorted(-rest, -KEEP_SHARE * tol)))]
+        axes = ind[chosen] >= SPLIT_SHARE * ind[chosen].max(axis=1, keepdims=True)
+        axes &= width[chosen] > shortest
+        some = axes.any(axis=1)
+        chosen, axes = chosen[some], axes[some]
+        cost = per_box << axes.sum(axis=1)
+        within = np.cumsum(cost) <= budget - evaluations
+        chosen, axes = chosen[within], axes[within]
+        if chosen.size == 0:
+            return MassResult(total, estimate / total, evaluations, False)
+        c_lo, c_width, parent = _children(lo[chosen], width[chosen], axes)
+        c_value, c_ind = _integrate_boxes(fn, c_lo, c_width, order, check)
+        evaluations += int(cost[within].sum())
+        rounds += 1
 
 class Density:
     r"""A positive density :math:`\rho'(x')` on a box.
@@ -188,11 +354,26 @@ class Density:
     gradient : callable, optional
         ``gradient(points)`` for points shaped ``(..., d)``: the exact
         :math:`\nabla\rho'` of ``function`` (unscaled), shaped ``(..., d)``.
+    thread_safe : bool
+        Whether ``function`` (and ``gradient``) is pointwise and may run on
+        several threads at once: its value at a point depends on that point's
+        coordinates only (not on the other points, nor on the shape or number
+        of the arrays it is given), and it keeps no state that concurrent calls
+        could disturb.  Then a large call (:data:`mkgrid._pointwise.THRESHOLD`
+        points or more, coordinates of one shape) is split into chunks of 1-D
+        arrays evaluated on numba's number of threads, with the same values to
+        the last bit as one call.  Default ``False``: an arbitrary callable is called once per
+        evaluation, on the calling thread.  ``True`` for the thesis examples,
+        expression strings and densities from samples; leave it ``False`` for a
+        function that runs numba's parallel kernels (those must not be entered
+        from several threads at once) or that is not pointwise (e.g. an
+        iteration with one stopping test for all its points).
     """
 
     def __init__(self, function: Callable, dim: int, *, name: str | None = None,
                  breakpoints=None, scale: float = 1.0, mass_rtol: float = 1e-8,
-                 known_mass: float | None = None, box=None, gradient: Callable | None = None):
+                 known_mass: float | None = None, box=None, gradient: Callable | None = None,
+                 thread_safe: bool = False):
         if not callable(function):
             raise InputError(f"density must be callable, an expression string or an example number, got {function!r}")
         if dim not in (2, 3):
@@ -207,8 +388,11 @@ class Density:
         if gradient is not None and not callable(gradient):
             raise InputError(f"gradient must be callable, got {gradient!r}")
         self._gradient = gradient
+        self.thread_safe = bool(thread_safe)
         self._known_mass = None if known_mass is None else float(known_mass)
         self._mass: MassResult | None = None
+        # computed masses by (box, scale, rtol, breakpoints), shared with the copies of on_box (Density.mass)
+        self._mass_cache: dict = {}
         if known_mass is not None:
             self._mass = MassResult(float(known_mass) * self.scale, 0.0, 0, True)
         self.raw_mass: MassResult | None = None
@@ -225,7 +409,9 @@ class Density:
     def _copy(self, *, scale=None, box=None, known_mass=None) -> Density:
         out = Density(self.function, self.dim, name=self.name, breakpoints=self.breakpoints,
                       scale=self.scale if scale is None else scale, mass_rtol=self.mass_rtol,
-                      box=self.box if box is None else box, gradient=self._gradient, known_mass=known_mass)
+                      box=self.box if box is None else box, gradient=self._gradient, known_mass=known_mass,
+                      thread_safe=self.thread_safe)
+        out._mass_cache = self._mass_cache
         return out
 
     def on_box(self, box) -> Density:
@@ -261,6 +447,11 @@ class Density:
         the solver's own vertex positions, and a callable that writes into its
         arguments would move the grid.  Anything it raises is reported as an
         :class:`InputError` naming the density.
+
+        A ``thread_safe`` density given :data:`mkgrid._pointwise.THRESHOLD`
+        points or more (coordinates of one shape) is evaluated in chunks of
+        1-D arrays, on several threads where numba's thread count allows
+        (:func:`mkgrid._pointwise.map_chunks`).
         """
         views = []
         for c in coords:
@@ -272,6 +463,9 @@ class Density:
             shape = None
         try:
             with np.errstate(all="ignore"):
+                # the size first: a small call, the common case, pays one comparison
+                if views and views[0].size >= _pointwise.THRESHOLD and self.thread_safe and shape is not None:
+                    return self._chunked(views)
                 vals = np.asarray(self.function(*views), dtype=float)
             if shape is not None and vals.shape == shape:  # the common case, without broadcasting's overhead
                 return self.scale * vals
@@ -285,6 +479,27 @@ class Density:
             raise InputError(f"density {self.name!r} failed when evaluated ({type(exc).__name__}: {message}); "
                              f"it is called with read-only arrays x, y[, z] and must return values of their "
                              f"broadcast shape") from None
+
+    def _chunked(self, views: list[np.ndarray]) -> np.ndarray:
+        """:meth:`evaluate` of a ``thread_safe`` density at read-only coordinate arrays of one shape, in chunks.
+
+        Each chunk's values are scaled into their slice of the result while in cache; ``scale * vals`` is the
+        same multiplication as one call's, so the values agree to the last bit for a pointwise function.
+        """
+        shape = views[0].shape
+        # flat views where the strides allow (the columns of points (..., d), meshes): no copy of the coordinates
+        flat = [v.reshape(-1) for v in views]
+        for f in flat:
+            f.setflags(write=False)  # a copy (strides that do not flatten) is as read-only as the view
+        out = np.empty(flat[0].size)
+        function, scale = self.function, self.scale
+
+        def task(start: int, stop: int) -> None:
+            vals = np.asarray(function(*(f[start:stop] for f in flat)), dtype=float)
+            np.multiply(scale, vals, out=out[start:stop])
+
+        _pointwise.map_chunks(task, out.size, workers=_pointwise.threads())
+        return out.reshape(shape)
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
         """Values at points shaped ``(..., d)``."""
@@ -362,13 +577,31 @@ class Density:
             self.check_values(self.evaluate(*mesh), mesh, where)
 
     def mass(self) -> MassResult:
-        """Mass of the (scaled) density, cached; every quadrature node is checked."""
-        if self._mass is None:
-            def check(vals, mesh):
-                self.check_values(vals, mesh, " (a quadrature node)")
+        """Mass of the (scaled) density over its :attr:`domain` (:func:`gauss_legendre_mass`), cached.
 
-            r = gauss_legendre_mass(lambda *c: self.evaluate(*c), self.dim, breakpoints=list(self.breakpoints),
-                                    rtol=self.mass_rtol, check=check, box=self.domain)
+        Every quadrature node is checked (:meth:`check_values`); an unconverged quadrature warns
+        (:class:`~mkgrid.errors.MassQuadratureWarning`) once per density object.
+
+        Notes
+        -----
+        The cache is shared by the copies that :meth:`on_box` binds (each solve binds a formula to its box):
+        the second solve of one density on one box reuses the first one's quadrature.  It is keyed by the box,
+        ``scale``, ``mass_rtol`` and ``breakpoints``, and holds the function it was computed for.
+        """
+        if self._mass is None:
+            key = (self.domain, self.scale, self.mass_rtol, self.breakpoints)
+            cached = self._mass_cache.get(key)
+            if cached is not None and cached[0] is self.function:
+                r = cached[1]
+            else:
+                def check(vals, coords):
+                    self.check_values(vals, coords, " (a quadrature node)")
+
+                r = gauss_legendre_mass(lambda *c: self.evaluate(*c), self.dim, breakpoints=list(self.breakpoints),
+                                        rtol=self.mass_rtol, check=check, box=self.domain)
+                self._mass_cache[key] = (self.function, r)
+                while len(self._mass_cache) > _MASS_CACHE_SIZE:
+                    del self._mass_cache[next(iter(self._mass_cache))]
             if not r.converged:
                 warnings.warn(
                     f"the mass of density {self.name!r} reached relative accuracy {r.relative_error_estimate:.1e} "
@@ -411,7 +644,8 @@ def _as_density(density, dim: int) -> Density:
             raise InputError(f"example {density} is {ex.dim}-D but dim={dim}; pass dim={ex.dim}")
         return ex.density
     if isinstance(density, str):
-        return Density(compile_expression(density, dim), dim, name=density)
+        # the compiled program is NumPy ufuncs on a stack of its own: pointwise, and safe on several threads
+        return Density(compile_expression(density, dim), dim, name=density, thread_safe=True)
     if isinstance(density, np.ndarray):
         from .sources import from_array
 

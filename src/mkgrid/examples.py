@@ -96,13 +96,57 @@ def _spiral_gradient(p):
     return out
 
 
+#: within this distance of its singular line the 3-D spiral's gradient (unbounded there, like 1/distance) is tapered
+#: to zero (:func:`_spiral3_gradient`)
+SPIRAL_LINE_TAPER = 1e-3
+
+
+def _spiral3_gradient(p):
+    r"""The 3-D spiral's gradient, tapered to zero at its singular line :math:`X = Y = 0`.
+
+    Notes
+    -----
+    With :math:`X, Y, Z` the offsets from :math:`(0.7, 0.5, 0.3)`, :math:`\varrho = \sqrt{X^2 + Y^2}`,
+    :math:`r^2 = \varrho^2 + Z^2`, :math:`\phi = 10 r^2`, :math:`c, s = \cos\phi, \sin\phi`:
+    :math:`r\cos(\theta - \phi) = q\,a` with :math:`q = r/\varrho` and :math:`a = Xc + Ys`, and
+    :math:`\rho' = 2/(25 w^2 + 1) + 1`, :math:`w = q a`, so that
+    :math:`\nabla\rho' = -100\,w\,(25w^2 + 1)^{-2}\,(a\nabla q + q\nabla a)` with
+    :math:`\nabla q = (-XZ^2, -YZ^2, Z\varrho^2)/(r\varrho^3)` and
+    :math:`\nabla a = (c, s, 0) + 20\,(Yc - Xs)\,(X, Y, Z)`.
+    Off the plane :math:`Z = 0` the density has no limit at the line (its value depends on the direction
+    :math:`\theta`) and the gradient grows like :math:`r/\varrho`; it only steers the Newton step (the drift of
+    the linearisation), not the discrete equation, so within :data:`SPIRAL_LINE_TAPER` of the line it is scaled
+    by :math:`\varrho/\delta` and is zero on the line: bounded, as the quarter-cell differences it replaces were
+    (measured at 80^3: the same 5 Newton steps, the assembly 1.9x cheaper, vertices equal to 2e-10).
+    """
+    X, Y, Z = p[..., 0] - 0.7, p[..., 1] - 0.5, p[..., 2] - 0.3
+    rho2 = X * X + Y * Y
+    r2 = rho2 + Z * Z
+    phi = 10 * r2
+    c, s = np.cos(phi), np.sin(phi)
+    a, b = X * c + Y * s, Y * c - X * s
+    rho = np.sqrt(rho2)
+    on_line = rho == 0.0
+    safe = np.where(on_line, 1.0, rho)
+    r = np.sqrt(r2)
+    q = r / safe
+    w = q * a
+    fac = 1.0 / (np.where(on_line, 1.0, r) * safe**3)
+    outer = -100 * w / (25 * w * w + 1) ** 2 * np.where(on_line, 0.0, np.minimum(1.0, rho / SPIRAL_LINE_TAPER))
+    out = np.empty(p.shape)
+    out[..., 0] = outer * (a * (-X * Z * Z * fac) + q * (c + 20 * X * b))
+    out[..., 1] = outer * (a * (-Y * Z * Z * fac) + q * (s + 20 * Y * b))
+    out[..., 2] = outer * (a * (Z * rho2 * fac) + q * (20 * Z * b))
+    return out
+
+
 _LAM = dict(lam=1e3, lam_amp=10.0, lam_damp=0.1, lam_max=1e6)
 
 
 def _make():
     out = {}
-    # exact gradients (the Newton linearisation's drift) for all but Example 6, whose density jumps across the
-    # line x = 0.7, y = 0.5: there the gradient is unbounded and the bounded quarter-cell difference is kept
+    # exact gradients (the Newton linearisation's drift); Example 6's is tapered at its singular line x = 0.7,
+    # y = 0.5, where it is unbounded (_spiral3_gradient)
     spec = [
         (1, 2, "Gaussian bump", "exp(-((x-0.5)**2 + (y-0.5)**2)/0.05) + 0.1", _gauss, 100.0, None, _gauss_gradient),
         (2, 2, "periodic rings", "1/(2 + cos(8*pi*sqrt((x-0.5)**2 + (y-0.5)**2)))", _waves, 100.0, None,
@@ -114,10 +158,10 @@ def _make():
         (5, 3, "periodic shells", "0.01/(2 + cos(8*pi*sqrt((x-0.5)**2 + (y-0.5)**2 + (z-0.5)**2)))", _waves3,
          100.0, None, _waves3_gradient),
         (6, 3, "spiral", "2/((5*r*cos(theta - 10*r**2))**2 + 1) + 1, r about (0.7, 0.5, 0.3), theta in x-y",
-         _spiral, 10.0, [(0.7,), (0.5,), ()], None),
+         _spiral, 10.0, [(0.7,), (0.5,), ()], _spiral3_gradient),
     ]
     for number, dim, title, expr, fn, lam_min, bps, grad in spec:
-        dens = Density(fn, dim, name=f"example {number}", breakpoints=bps, gradient=grad)
+        dens = Density(fn, dim, name=f"example {number}", breakpoints=bps, gradient=grad, thread_safe=True)
         out[number] = Example(number, dim, title, expr, dens, dict(_LAM, lam_min=lam_min))
     return out
 

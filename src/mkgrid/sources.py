@@ -580,7 +580,10 @@ def from_array(values, *, box=None, floor=None, smooth: float = 0.0, name: str |
         return np.maximum(spline.evaluate(*coords), floor)
 
     function.__name__ = label
-    density = Density(function, dim, name=label, known_mass=mass, box=box, gradient=spline.gradient)
+    # the spline's values are NumPy gathers and ufuncs on arrays built at construction (pointwise: clamping
+    # changes no point inside the box), safe on several threads
+    density = Density(function, dim, name=label, known_mass=mass, box=box, gradient=spline.gradient,
+                      thread_safe=True)
     density.spline = spline
     density.floor = floor
     density.raised_coefficients = raised

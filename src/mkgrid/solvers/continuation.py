@@ -48,6 +48,8 @@ class BlendedDensity:
         self.name = f"{density.name} (blend t={t:.3g})"
         self.box = getattr(density, "box", None)
         self.has_gradient = getattr(density, "has_gradient", False)
+        # pointwise as its base is (mkgrid._pointwise): the finite-difference gradient's chunks may run threaded
+        self.thread_safe = getattr(density, "thread_safe", False)
 
     def gradient(self, points: np.ndarray) -> np.ndarray:
         return self.t * self.base.gradient(points)

@@ -352,8 +352,10 @@ _WARMING = False
 
 @functools.cache
 def _warm_up_kernels() -> None:
-    from .. import _assembly, _bandlu, _cellkernels, _evaluate, _kernels, _vcycle
+    from .. import _assembly, _bandlu, _cellkernels, _compile, _evaluate, _kernels, _vcycle
 
+    # the first run on a machine: the cold modules are compiled in child processes on all cores, then loaded here
+    _compile.compile_cold()
     for module in (_kernels, _vcycle, _evaluate, _assembly, _cellkernels, _bandlu):
         module.warm_up()
     _warm_up_solves()

@@ -212,7 +212,9 @@ def _null_space_step(problem: Problem, st: State, opts, solver, rhs, rtol, carry
         y1 = _stencil_step(problem, st, solver, rhs, rtol)
         mean = float(np.mean(y1))
         return y1 - mean, -NULL_SPACE_SHIFT * mean, carry
-    if opts.linearize_density:
+    if opts.linearize_density and exact:
+        K = problem.newton_matrix(st, pin=True)  # the direct solver never reads the monotone matrix
+    elif opts.linearize_density:
         K, M = problem.newton_matrices(st, pin=exact, shift=shift)
     else:
         K, M = problem.matrix(st, pin=exact, shift=shift), None

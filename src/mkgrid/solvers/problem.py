@@ -101,6 +101,8 @@ class Problem:
         # the compiled evaluation's denominators, and whether its controls run serial (small grids)
         self._constants = c.constants
         self._serial = _evaluate is not None and grid.size < _evaluate.SERIAL_BELOW
+        #: the CSR matrix :meth:`newton_matrix` writes its values into, one per Problem (its arrays reused)
+        self._exact = None
 
     @property
     def pattern(self):
@@ -242,6 +244,39 @@ class Problem:
         self.timer.assembly += time.perf_counter() - t
         return K, (None if np.array_equal(K.data, M.data) else M)
 
+    def newton_matrix(self, state: State, *, pin: bool = False):
+        r"""The exact derivative :math:`K` of :meth:`newton_matrices` alone (no shift), without the monotone matrix.
+
+        For the direct solver, which factors :math:`K` as it is and never reads :math:`M`.  Why apart: the
+        monotone matrix and the comparison of the two were about a third of a Newton step's assembly on small
+        grids, and the CSR object's construction (SciPy's checks) another sixth.  With numba the values are
+        written into one CSR matrix per Problem, its values overwritten by the next call: the matrix returned
+        is valid until then (the direct solver copies what it factors; nothing else keeps it).  The values
+        are those of :meth:`newton_matrices`'s :math:`K` (tested).
+        """
+        t = time.perf_counter()
+        c, C = self._linearisation(state)
+        full = state.field.controls
+        d, n = self.grid.dim, self.grid.size
+        if C is not None and C[0].size:
+            full = full.copy()
+            full.reshape(-1, d, d)[C[0]] += C[1]
+        pin_row = self.pin if pin else None
+        if self._constants is None or d not in (2, 3):
+            K = self.pattern.operator(full, self.grid.spacing, c, scheme="central", pin=pin_row)
+        else:
+            from .._assembly import operator_data
+            from ..stencils import offsets
+
+            p = self.pattern
+            data = operator_data(self.grid.cells, offsets(d), p.indptr, p.diagonal, full.reshape(n, d, d),
+                                 self.grid.spacing, c.reshape(n, d), "central", 0.0, pin_row,
+                                 out=None if self._exact is None else self._exact.data)
+            if self._exact is None:
+                self._exact = p.csr(data)
+            K = self._exact
+        self.timer.assembly += time.perf_counter() - t
+        return K
 
     def newton_stencils(self, state: State, buffer, *, shift: float = 0.0):
         r""":meth:`newton_matrices` in the stencil format of the compiled multigrid (no CSR values, no pattern).
