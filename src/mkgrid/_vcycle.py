@@ -56,7 +56,7 @@ from __future__ import annotations
 
 import sys
 import weakref
-from functools import cache
+from functools import cache, lru_cache
 
 import numpy as np
 import scipy.sparse as sp
@@ -1449,7 +1449,17 @@ def _address(a: np.ndarray) -> int:
 
 def _hierarchy_layout(cells, sequence, codes):
     """Shapes, halved axes, codes, sizes, code counts, offsets and paddings of every level, and where each level's
-    values and offsets start (``vst``, ``ost``): the layout of :class:`StencilHierarchy` for a finest ``codes``."""
+    values and offsets start (``vst``, ``ost``): the layout of :class:`StencilHierarchy` for a finest ``codes``.
+
+    Cached: every Newton step on a grid builds the hierarchy of the same layout, and its
+    Python loops took 0.4-0.5 ms a build (measured at 32^2-128^2, 2026-12-13), a few per cent of a small solve."""
+    return _layout(tuple(int(c) for c in cells), tuple((tuple(int(c) for c in coarse), tuple(int(a) for a in axes))
+                                                      for coarse, axes in sequence),
+                   tuple(int(c) for c in np.asarray(codes).ravel()))
+
+
+@lru_cache(maxsize=64)
+def _layout(cells, sequence, codes):
     shape = _shape3(c + 1 for c in cells)
     d = len(cells)
     shapes, halved, level_codes = [shape], [], [np.asarray(codes, dtype=np.int64)]
@@ -1466,7 +1476,9 @@ def _hierarchy_layout(cells, sequence, codes):
     pads = [int(np.abs(o).max()) for o in offs]
     vst = np.concatenate([[0], np.cumsum([s * m for s, m in zip(sizes, ms, strict=True)])])
     ost = np.concatenate([[0], np.cumsum(ms)])
-    return shapes, halved, level_codes, sizes, ms, offs, pads, vst, ost
+    # shared by every hierarchy of this layout, never written; not flagged read-only, since numba compiles a kernel
+    # apart for read-only arguments (the codes and halved axes go to the Galerkin kernels)
+    return tuple(shapes), tuple(halved), tuple(level_codes), tuple(sizes), tuple(ms), tuple(offs), tuple(pads), vst, ost
 
 
 def hierarchy_size(cells, sequence, codes) -> int:

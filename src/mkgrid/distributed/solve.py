@@ -1,6 +1,7 @@
 r"""The distributed solve: Newton on each rank's block, global quantities as MPI reductions, rank 0 gathers.
 
-The iteration is :func:`mkgrid.solvers.newton.policy_iteration` with the
+The iteration is the serial loop itself, :func:`mkgrid.solvers.newton.iterate`, on
+a :class:`Level` (the interface of :class:`~mkgrid.solvers.newton.SerialLevel`) with the
 multigrid null-space step (:func:`mkgrid.solvers.newton._null_space_step`:
 :math:`K_\varepsilon y = \kappa - \mu` with the shift :math:`\varepsilon I`,
 :math:`\delta v = y - \bar y`, :math:`\delta\kappa = -\varepsilon\bar y`), step
@@ -39,18 +40,9 @@ from ..controls import ControlField
 from ..errors import InputError
 from ..grid import Grid
 from ..linalg import LinearSolverError
-from ..solvers.newton import (
-    DIVERGENCE_GROWTH,
-    MIN_STEP,
-    NONMONOTONE_GROWTH,
-    NONMONOTONE_STEPS,
-    NULL_SPACE_SHIFT,
-    STAGNATION_DECREASE,
-    STAGNATION_WINDOW,
-    _forcing,
-)
+from ..solvers.newton import NULL_SPACE_SHIFT, iterate
 from ..solvers.problem import NonFiniteIterate, Problem, State, Timer
-from ..solvers.result import IterationRecord, Outcome
+from ..solvers.result import Outcome
 from ..solvers.status import Status
 
 __all__ = ["RankResult", "Level", "check_supported", "distributed_solve"]
@@ -160,115 +152,40 @@ class Level:
         """The owned block of a ghosted-block field (a copy)."""
         return np.ascontiguousarray(a[self.block.owned])
 
+    def finite(self, x) -> bool:
+        return self.max_abs(x) < float("inf")
+
+    def step(self, st: LocalState, opts, rhs: np.ndarray, rtol: float):
+        """The null-space step of the multigrid path of :func:`mkgrid.solvers.newton._null_space_step`, distributed."""
+        problem = self.problem
+        if opts.linearize_density:
+            K, M = problem.newton_matrices(st.state, shift=NULL_SPACE_SHIFT)
+        else:
+            K, M = problem.matrix(st.state, shift=NULL_SPACE_SHIFT), None
+        # one rank's exact matrix may equal its monotone one and another's not: the V-cycle's matrix is M wherever any
+        # rank has one (K's values on the ranks where they coincide)
+        separate = self.any(M is not None)
+        t = time.perf_counter()
+        self.solver.set_matrices(K, M if separate else None)
+        problem.timer.assembly += time.perf_counter() - t
+        t = time.perf_counter()
+        setup0 = self.solver.stats.setup_time
+        try:
+            y = self.solver.solve(rhs, rtol)
+        except LinearSolverError as e:
+            if not separate:
+                raise
+            log.info("cells %s: the exact Newton matrix failed (%s); the monotone one instead", self.grid.cells, e)
+            y = self.solver.solve(rhs, rtol, monotone=True)
+        setup = self.solver.stats.setup_time - setup0
+        problem.timer.setup += setup
+        problem.timer.solve += time.perf_counter() - t - setup
+        mean = self.mean(y)
+        return y - mean, -NULL_SPACE_SHIFT * mean
+
     def destroy(self) -> None:
         self.solver.destroy()
         self.dm.destroy()
-
-
-def _step(level: Level, st: LocalState, opts, rhs: np.ndarray, rtol: float):
-    """The null-space step of the multigrid path of :func:`mkgrid.solvers.newton._null_space_step`, distributed."""
-    problem = level.problem
-    if opts.linearize_density:
-        K, M = problem.newton_matrices(st.state, shift=NULL_SPACE_SHIFT)
-    else:
-        K, M = problem.matrix(st.state, shift=NULL_SPACE_SHIFT), None
-    # one rank's exact matrix may equal its monotone one and another's not: the V-cycle's matrix is M wherever any
-    # rank has one (K's values on the ranks where they coincide)
-    separate = level.any(M is not None)
-    t = time.perf_counter()
-    level.solver.set_matrices(K, M if separate else None)
-    problem.timer.assembly += time.perf_counter() - t
-    t = time.perf_counter()
-    setup0 = level.solver.stats.setup_time
-    try:
-        y = level.solver.solve(rhs, rtol)
-    except LinearSolverError as e:
-        if not separate:
-            raise
-        log.info("cells %s: the exact Newton matrix failed (%s); the monotone one instead", level.grid.cells, e)
-        y = level.solver.solve(rhs, rtol, monotone=True)
-    setup = level.solver.stats.setup_time - setup0
-    problem.timer.setup += setup
-    problem.timer.solve += time.perf_counter() - t - setup
-    mean = level.mean(y)
-    return y - mean, -NULL_SPACE_SHIFT * mean
-
-
-def newton(level: Level, opts, v0: np.ndarray) -> Outcome:
-    """:func:`mkgrid.solvers.newton.policy_iteration` on ``level`` from the owned potential ``v0`` (collective).
-
-    The same iteration, tests and messages; every global quantity a reduction.
-    The returned :class:`~mkgrid.solvers.result.Outcome` holds a :class:`LocalState`.
-    """
-    grid = level.grid
-    st = level.evaluate(v0)
-    kappa = level.mean(st.value)
-    history = []
-    fevals = nonmonotone = 0
-    for it in range(opts.maxiter + 1):
-        r = st.value - kappa
-        res_max = level.max_abs(r)
-        rec = IterationRecord(it, level.rms(r), res_max, kappa=kappa, grid_n=max(grid.cells),
-                              function_evaluations=fevals)
-        history.append(rec)
-        log.debug("cells %s it=%d |mu-kappa|max=%.3e kappa=%.3e", grid.cells, it, res_max, kappa)
-
-        def outcome(status, message, st=st, kappa=kappa, it=it, fevals=fevals):
-            return Outcome(st, kappa, status is Status.CONVERGED, status, message, it, fevals, history)
-
-        if res_max <= opts.tol:
-            return outcome(Status.CONVERGED,
-                           f"max |mu - kappa| = {res_max:.2e} <= tol = {opts.tol:.1e} after {it} iterations")
-        if it == opts.maxiter:
-            break
-        earlier = history[-1 - STAGNATION_WINDOW].residual if it >= STAGNATION_WINDOW else float("inf")
-        if rec.residual > (1 - STAGNATION_DECREASE) * earlier:
-            return outcome(Status.STAGNATED,
-                           f"the residual stopped decreasing: max |mu - kappa| = {res_max:.2e} > tol = "
-                           f"{opts.tol:.1e} after {it} iterations")
-        if not opts.line_search and rec.residual > DIVERGENCE_GROWTH * history[0].residual:
-            return outcome(Status.DIVERGED, f"the residual grew to {rec.residual:.2e} at iteration {it}")
-        rtol = _forcing(res_max, opts.tol)
-        try:
-            dv, dk = _step(level, st, opts, -r.reshape(-1), rtol)
-        except LinearSolverError as e:
-            return outcome(Status.LINEAR_SOLVER_FAILED, f"iteration {it + 1}: {e}")
-        if not (level.max_abs(dv) < float("inf") and np.isfinite(dk)):
-            return outcome(Status.LINEAR_SOLVER_FAILED, f"iteration {it + 1}: the Newton step is not finite")
-        dv = dv.reshape(st.v.shape)
-        step, phi0 = 1.0, rec.residual
-        best = (float("inf"), None, 0.0)
-        while True:
-            try:
-                trial = level.evaluate(st.v + step * dv)
-                phi = level.rms(trial.value - (kappa + step * dk))
-            except NonFiniteIterate:
-                trial, phi = None, float("inf")
-            fevals += 1
-            if phi < best[0]:
-                best = (phi, trial, step)
-            if not opts.line_search or phi <= (1 - 1e-4 * step) * phi0 or step <= MIN_STEP:
-                break
-            step *= 0.5
-        if opts.line_search and not phi <= (1 - 1e-4 * step) * phi0:
-            if nonmonotone < NONMONOTONE_STEPS and best[0] <= NONMONOTONE_GROWTH * phi0:
-                nonmonotone += 1
-                phi, trial, step = best
-                log.info("cells %s it=%d: no decrease, non-monotone step %.3g (residual x%.3f)", grid.cells, it, step,
-                         phi / phi0)
-            else:
-                return outcome(Status.LINE_SEARCH_FAILED,
-                               f"iteration {it + 1}: no step length down to {MIN_STEP:.1e} reduces the residual "
-                               f"(max |mu - kappa| = {res_max:.2e} > tol = {opts.tol:.1e})", fevals=fevals)
-        if trial is None or not np.isfinite(phi):
-            return outcome(Status.DIVERGED, f"iteration {it + 1}: the iterate is not finite", fevals=fevals)
-        rec.step = level.rms(step * dv)
-        rec.step_length = step
-        rec.function_evaluations = fevals
-        st, kappa = trial, kappa + step * dk
-    return Outcome(st, kappa, False, Status.MAX_ITERATIONS,
-                   f"no convergence in maxiter = {opts.maxiter} iterations: max |mu - kappa| = {res_max:.2e} "
-                   f"> tol = {opts.tol:.1e}", opts.maxiter, fevals, history)
 
 
 def _refined(coarse: Level, v: np.ndarray, fine: Level, axes) -> np.ndarray:
@@ -328,7 +245,7 @@ def _nested(grid: Grid, density, opts, timer: Timer, comm, coarse_history: list,
             start = np.ascontiguousarray(v0[level.block.global_slices])
         else:  # the coarsest level, or one after a level that failed: the identity
             start = np.zeros(level.block.shape)
-        out = newton(level, replace(opts, tol=tol), start)
+        out = iterate(level, replace(opts, tol=tol), start)
         levels.append((level, out))
         if below:
             coarse_history.extend(out.history)
@@ -457,15 +374,7 @@ def distributed_solve(density=1, *, n=80, dim=None, box=None, method: str = "new
     options = {**options, "continuation": False}
     comm = comm_world()
     grid, opts = driver._setup(density, n, dim, box, method, options)
-    v0 = None
-    if initial_potential is not None:
-        u0 = np.asarray(initial_potential, dtype=float)
-        if u0.shape != grid.shape:
-            raise InputError(f"initial_potential has shape {u0.shape}, expected {grid.shape} for cells "
-                             f"{grid.cells}, dim={grid.dim}")
-        if not np.all(np.isfinite(u0)):
-            raise InputError("initial_potential contains non-finite values")
-        v0 = u0 - grid.quadratic()
+    v0 = driver._initial_guess(grid, initial_potential)
     dens = driver._bind(density, grid)
     t_start = driver._startup()
     unit, t_norm = driver._normalised(dens)

@@ -269,15 +269,7 @@ def solve(density=1, *, n=80, dim: int | None = None, box=None, method: str = "n
         return distributed_solve(density, n=n, dim=dim, box=box, method=method,
                                  initial_potential=initial_potential, **options)
     grid, opts = _setup(density, n, dim, box, method, options)
-    v0 = None
-    if initial_potential is not None:
-        u0 = np.asarray(initial_potential, dtype=float)
-        if u0.shape != grid.shape:
-            raise InputError(f"initial_potential has shape {u0.shape}, expected {grid.shape} for cells "
-                             f"{grid.cells}, dim={grid.dim}")
-        if not np.all(np.isfinite(u0)):
-            raise InputError("initial_potential contains non-finite values")
-        v0 = u0 - grid.quadratic()
+    v0 = _initial_guess(grid, initial_potential)
     dens = _bind(density, grid)
     t_start = _startup()
     unit, t_norm = _normalised(dens)
@@ -292,6 +284,19 @@ def solve(density=1, *, n=80, dim: int | None = None, box=None, method: str = "n
     timings = {"normalisation": t_norm, "startup": t_start, "wall_time": wall}
     return _result(grid, method, opts, unit, out, solver, coarse_history, estimate, timer, timings,
                    continuation_steps=sum(o.continuation_steps for _, o in levels), stacklevel=3)
+
+
+def _initial_guess(grid: Grid, initial_potential) -> np.ndarray | None:
+    """The start :math:`v_0 = u_0 - \tfrac12|x|^2` from a given potential :math:`u_0` (checked), else ``None``."""
+    if initial_potential is None:
+        return None
+    u0 = np.asarray(initial_potential, dtype=float)
+    if u0.shape != grid.shape:
+        raise InputError(f"initial_potential has shape {u0.shape}, expected {grid.shape} for cells "
+                         f"{grid.cells}, dim={grid.dim}")
+    if not np.all(np.isfinite(u0)):
+        raise InputError("initial_potential contains non-finite values")
+    return u0 - grid.quadratic()
 
 
 def _setup(density, n, dim, box, method, options) -> tuple[Grid, object]:

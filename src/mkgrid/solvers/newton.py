@@ -15,7 +15,7 @@ from .problem import NonFiniteIterate, Problem, State, rms
 from .result import IterationRecord, Outcome
 from .status import Status
 
-__all__ = ["policy_iteration", "NULL_SPACE_SHIFT", "MIN_STEP"]
+__all__ = ["policy_iteration", "iterate", "SerialLevel", "NULL_SPACE_SHIFT", "MIN_STEP"]
 
 log = logging.getLogger(__name__)
 
@@ -45,18 +45,59 @@ def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, solv
     density that jumps is not differentiable), stagnated (the RMS residual fell by less than
     1 % over 6 iterations), linear solver failed, diverged (a non-finite
     iterate, or without line search a residual :math:`10^6` times the first),
-    or the iteration limit.
+    or the iteration limit.  The loop is :func:`iterate` on a :class:`SerialLevel`.
     """
-    grid = problem.grid
-    st = problem.evaluate(v0)
-    kappa = float(np.mean(st.value))
+    return iterate(SerialLevel(problem, solver), opts, v0)
+
+
+class SerialLevel:
+    """The level of :func:`iterate` in one process: ``problem`` evaluated and ``solver`` stepping on the whole
+    grid, every global quantity NumPy's.  (:class:`mkgrid.distributed.solve.Level` is the same interface over MPI
+    ranks, its reductions collective.)"""
+
+    def __init__(self, problem: Problem, solver):
+        self.problem, self.solver, self.grid = problem, solver, problem.grid
+        self._carry = _Carry()
+
+    def evaluate(self, v: np.ndarray) -> State:
+        return self.problem.evaluate(v)
+
+    @staticmethod
+    def mean(x) -> float:
+        return float(np.mean(x))
+
+    @staticmethod
+    def rms(x) -> float:
+        return rms(x)
+
+    @staticmethod
+    def max_abs(x) -> float:
+        return float(np.max(np.abs(x)))
+
+    @staticmethod
+    def finite(x) -> bool:
+        return bool(np.all(np.isfinite(x)))
+
+    def step(self, st: State, opts, rhs: np.ndarray, rtol: float):
+        """``(dv, dk)`` of :func:`_null_space_step`; the factorisation it keeps goes to the next step."""
+        dv, dk, self._carry = _null_space_step(self.problem, st, opts, self.solver, rhs, rtol, self._carry)
+        return dv, dk
+
+
+def iterate(level, opts: NewtonOptions, v0: np.ndarray) -> Outcome:
+    """The loop of :func:`policy_iteration` on ``level`` (:class:`SerialLevel`, or the distributed level): its
+    ``evaluate(v)`` gives a state with ``v`` and ``value``, its reductions ``mean``, ``rms``, ``max_abs`` and
+    ``finite`` the global quantities, its ``step(state, opts, rhs, rtol)`` the Newton step ``(dv, dk)``."""
+    grid = level.grid
+    st = level.evaluate(v0)
+    kappa = level.mean(st.value)
     history = []
     fevals = nonmonotone = 0
-    carry = _Carry()
     for it in range(opts.maxiter + 1):
         r = st.value - kappa
-        res_max = float(np.max(np.abs(r)))
-        rec = IterationRecord(it, rms(r), res_max, kappa=kappa, grid_n=max(grid.cells), function_evaluations=fevals)
+        res_max = level.max_abs(r)
+        rec = IterationRecord(it, level.rms(r), res_max, kappa=kappa, grid_n=max(grid.cells),
+                              function_evaluations=fevals)
         history.append(rec)
         log.debug("cells %s it=%d |mu-kappa|max=%.3e kappa=%.3e", grid.cells, it, res_max, kappa)
 
@@ -77,12 +118,12 @@ def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, solv
             return outcome(Status.DIVERGED, f"the residual grew to {rec.residual:.2e} at iteration {it}")
         rtol = _forcing(res_max, opts.tol)
         try:
-            dv, dk, carry = _null_space_step(problem, st, opts, solver, -r.ravel(), rtol, carry)
+            dv, dk = level.step(st, opts, -r.reshape(-1), rtol)
         except LinearSolverError as e:
             return outcome(Status.LINEAR_SOLVER_FAILED, f"iteration {it + 1}: {e}")
-        if not (np.all(np.isfinite(dv)) and np.isfinite(dk)):
+        if not (level.finite(dv) and np.isfinite(dk)):
             return outcome(Status.LINEAR_SOLVER_FAILED, f"iteration {it + 1}: the Newton step is not finite")
-        dv = dv.reshape(grid.shape)
+        dv = dv.reshape(st.v.shape)
         step, phi0 = 1.0, rec.residual
         best = (float("inf"), None, 0.0)
         # the line search needs only the current potential: the rest of the state (controls, vertices, density:
@@ -91,8 +132,8 @@ def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, solv
         v_now, st, r, outcome, trial = st.v, None, None, None, None
         while True:
             try:
-                trial = problem.evaluate(v_now + step * dv)
-                phi = rms(trial.value - (kappa + step * dk))
+                trial = level.evaluate(v_now + step * dv)
+                phi = level.rms(trial.value - (kappa + step * dk))
             except NonFiniteIterate:
                 trial, phi = None, float("inf")
             fevals += 1
@@ -110,13 +151,13 @@ def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, solv
                 log.info("cells %s it=%d: no decrease, non-monotone step %.3g (residual x%.3f)", grid.cells, it, step,
                          phi / phi0)
             else:
-                return Outcome(problem.evaluate(v_now), kappa, False, Status.LINE_SEARCH_FAILED,
+                return Outcome(level.evaluate(v_now), kappa, False, Status.LINE_SEARCH_FAILED,
                                f"iteration {it + 1}: no step length down to {MIN_STEP:.1e} reduces the residual "
                                f"(max |mu - kappa| = {res_max:.2e} > tol = {opts.tol:.1e})", it, fevals, history)
         if trial is None or not np.isfinite(phi):
-            return Outcome(problem.evaluate(v_now), kappa, False, Status.DIVERGED,
+            return Outcome(level.evaluate(v_now), kappa, False, Status.DIVERGED,
                            f"iteration {it + 1}: the iterate is not finite", it, fevals, history)
-        rec.step = rms(step * dv)
+        rec.step = level.rms(step * dv)
         rec.step_length = step
         rec.function_evaluations = fevals
         st, kappa = trial, kappa + step * dk
