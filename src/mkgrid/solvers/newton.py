@@ -167,9 +167,15 @@ def iterate(level, opts: NewtonOptions, v0: np.ndarray) -> Outcome:
 
 
 def _forcing(res_max: float, tol: float) -> float:
-    """The relative tolerance of a Newton step's linear solve: Eisenstat-Walker-type forcing, loose far from the
-    solution, never tighter than what the stopping test needs."""
-    return min(1e-2, max(res_max**2, 0.1 * tol / res_max, 1e-10))
+    r"""The relative tolerance of a Newton step's linear solve: Eisenstat-Walker-type forcing, loose far from the
+    solution, never tighter than what the stopping test needs.
+
+    Why :math:`\eta = r` rather than :math:`r^2`: the first fine-grid step's residual falls by its nonlinear part
+    (about 0.03 on Example 4 at 80^3), far more than a linear solve to :math:`r` leaves, so :math:`r^2` over-solved
+    it.  Measured 2026-12-13 (2 cores AMD EPYC, best of 3 side by side in one process): the same Newton steps on
+    Examples 1, 3-6 from 32^2 to 512^2 and 80^3, one or two BiCGSTAB iterations fewer, 4-12 % less wall time
+    (Example 4 at 80^3 1.73 -> 1.61 s, Example 1 at 512^2 0.41 -> 0.36 s)."""
+    return min(1e-2, max(res_max, 0.1 * tol / res_max, 1e-10))
 
 
 #: shift of the multigrid variant of the null-space step (operator scale: the
