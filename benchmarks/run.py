@@ -15,6 +15,7 @@ import os
 import platform
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -124,6 +125,12 @@ def run_extra(timeout: float) -> dict:
         raise RuntimeError(f"benchmarks/small_grids.py: {small.stderr.strip().splitlines()[-1]}")
     extra["small"] = small.stdout
     extra["memory"] = _memory().measure(_memory().FULL_SIZES, timeout)  # issue 12: 64^3 ... 256^3, fresh processes
+    with tempfile.TemporaryDirectory() as tmp:  # issue 11: the first run of a plain install, numba's cache empty
+        first = subprocess.run([sys.executable, str(HERE / "first_run.py"), "--json", f"{tmp}/first.json"],
+                               capture_output=True, text=True, timeout=4 * timeout, env=env)
+        if first.returncode != 0:
+            raise RuntimeError(f"benchmarks/first_run.py: {first.stderr.strip().splitlines()[-1]}")
+        extra["first_run"] = json.loads(Path(f"{tmp}/first.json").read_text())
     return extra
 
 
@@ -289,6 +296,17 @@ def render(rows, command, header) -> str:
         lines += render_extra(header["extra"], by, total if len(thesis_runs) == 24 else None)
         if header["extra"].get("memory"):
             lines += _memory().render(header["extra"]["memory"], "python benchmarks/memory.py --full")
+    if (header.get("extra") or {}).get("first_run"):
+        first = header["extra"]["first_run"]
+        by_variant = {r["variant"]: r for r in first["rows"]}
+        lines += ["", "## The first run after an install (issue 11), `benchmarks/first_run.py`", "",
+                  "A fresh process's first `mkgrid.solve(1, n=16)` with numba's cache empty (fresh `NUMBA_CACHE_DIR`): "
+                  "*parallel* compiles the cold kernel modules in child processes on all cores (`mkgrid._compile`, "
+                  "as shipped), *sequential* with that switched off (one kernel after another in the process); *warm* "
+                  "is a second process on the filled cache.", "",
+                  "| parallel s | sequential s | sequential / parallel | warm s |", "|---|---|---|---|",
+                  f"| {by_variant['parallel']['wall_s']:.1f} | {by_variant['sequential']['wall_s']:.1f} | "
+                  f"{first['ratio']:.2f} | {by_variant['warm']['wall_s']:.1f} |"]
     # the distributed backend's scaling needs mpiexec and PETSc (make setup-mpi): measured by its own command,
     # benchmarks/mpi_scaling.py --write benchmarks/mpi_scaling.md, and carried over here as it was written
     mpi = HERE / "mpi_scaling.md"
