@@ -169,17 +169,15 @@ def _controls_2d_rows(diag, cp, cm, f, sign_tol, value, controls, hess, constrai
 def _controls_3d_rows(diag, cp, cm, f, sign_tol, combos, faces, value, controls, hess, constrained, source, lo, hi,
                       keep):
     A = np.empty((3, 3))
-    H = np.empty((3, 3))
     mus = np.empty(8)
     oks = np.empty(8, dtype=np.bool_)
     Hs = np.empty((3, 3))
-    scratch = np.empty((3, 3))
     for i in range(lo, hi):
         controls[i, :, :] = 0.0
         Hi = hess[i] if keep else Hs
         Hi[:, :] = 0.0
-        value[i], constrained[i] = _vertex(diag[i], cp[i], cm[i], f[i], sign_tol, combos, faces, A, H,
-                                           controls[i], Hi, mus, oks, scratch)
+        value[i], constrained[i] = _vertex(diag[i], cp[i], cm[i], f[i], sign_tol, combos, faces, A,
+                                           controls[i], Hi, mus, oks)
         M = controls[i]
         det = (M[0, 0] * (M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1])
                - M[0, 1] * (M[1, 0] * M[2, 2] - M[1, 2] * M[2, 0])
@@ -401,9 +399,12 @@ def _unravel(shape, i, idx):
 
 
 @njit(**_JIT)
-def _gauss_points(vertices, diag, cp, cm, rows, table, shape, h, points, hessians):
+def _gauss_points(vertices, diag, cp, cm, rows, table, shape, h, lower, upper, points, hessians):
+    """Writes the points and Hessians; returns whether every point lies in the closed box ``[lower, upper]`` (what
+    :func:`inside` would say of them, for none True: the caller tests for none itself)."""
     d = vertices.shape[1]
     idx = np.empty(d, dtype=np.int64)
+    inside = True
     for r in range(rows.size):
         i = rows[r]
         _unravel(shape, i, idx)
@@ -419,26 +420,39 @@ def _gauss_points(vertices, diag, cp, cm, rows, table, shape, h, points, hessian
                 off = h[0] * hessians[r, k, 0] * table[0, idx[0], (q >> (d - 1)) & 1]
                 for l in range(1, d):
                     off = off + h[l] * hessians[r, k, l] * table[l, idx[l], (q >> (d - 1 - l)) & 1]
-                points[q, r, k] = vertices[i, k] + off
+                x = vertices[i, k] + off
+                points[q, r, k] = x
+                if not (x >= lower[k] and x <= upper[k]):  # NaN is outside
+                    inside = False
+    return inside
+
+
+#: the box of :func:`gauss_points` without ``bounds``: every finite point is inside
+_NO_BOX = (np.full(3, -np.inf), np.full(3, np.inf))
 
 
 def gauss_points(vertices: np.ndarray, diag: np.ndarray, cp: np.ndarray, cm: np.ndarray, rows: np.ndarray,
-                 table: np.ndarray, h) -> tuple[np.ndarray, np.ndarray]:
+                 table: np.ndarray, h, bounds=None):
     """The Gauss points of the dual cells of the vertices ``rows`` (flat indices), shaped ``(2**d, m, d)``, and
     their central Hessians ``(m, d, d)``: what :func:`mkgrid.averaging.central_hessian` and the offsets of
     :class:`mkgrid.averaging.DualCellAverage` compute with NumPy, by the same operations.
 
     ``vertices`` is shaped ``grid.shape + (d,)``; ``table`` holds per axis the two nodes of every index along it,
-    ``(d, max cells + 1, 2)`` (:func:`mkgrid.averaging._node_tables`).
+    ``(d, max cells + 1, 2)`` (:func:`mkgrid.averaging._node_tables`).  With ``bounds`` (the box's lower and upper
+    corners, float arrays) a third value is returned: whether every point lies in the closed box and at least one
+    point is there (:func:`inside` of the points), found while the points are written (no second pass, no call).
     """
     d = vertices.shape[-1]
     shape = np.array(vertices.shape[:-1], dtype=np.int64)
     flat = [np.ascontiguousarray(a.reshape(-1, a.shape[-1])) for a in (vertices, diag, cp, cm)]
     points = np.empty((2**d, rows.size, d))
     hessians = np.empty((rows.size, d, d))
-    _gauss_points(*flat, np.ascontiguousarray(rows, dtype=np.int64), table, shape, np.asarray(h, dtype=float),
-                  points, hessians)
-    return points, hessians
+    lower, upper = _NO_BOX if bounds is None else bounds
+    inside = _gauss_points(*flat, np.ascontiguousarray(rows, dtype=np.int64), table, shape,
+                           np.asarray(h, dtype=float), lower, upper, points, hessians)
+    if bounds is None:
+        return points, hessians
+    return points, hessians, bool(inside) and rows.size > 0
 
 
 @njit(**_JIT)
@@ -557,6 +571,97 @@ def drift(grad: np.ndarray, weight: np.ndarray, screened: np.ndarray, weights, u
     return beta, C
 
 
+@njit(**_JIT)
+def _screen_rows_2d(rho, second_weight, face_weight, delta0_in, delta0_face, steepness2, screen):
+    """:func:`_screen`, :func:`_grow` and the gather of :func:`screen` for a 2-D field in one call: the flat indices
+    of the screened vertices and their delta0, by the floating-point operations of :func:`_screen` (the axes in its
+    order, the same comparisons)."""
+    n0, n1 = rho.shape[0] - 1, rho.shape[1] - 1
+    d0 = np.empty(rho.shape)
+    mask = np.empty(rho.shape, dtype=np.bool_)
+    for i in range(n0 + 1):
+        up0, dn0 = _reflect(i + 1, n0), _reflect(i - 1, n0)
+        for j in range(n1 + 1):
+            r = rho[i, j]
+            second = 0.0
+            normal = 0.0
+            ru, rd = rho[up0, j], rho[dn0, j]
+            s = abs(ru + rd - 2 * r) / second_weight
+            if s > second:
+                second = s
+            if i == 0:
+                s = abs(ru - r) / face_weight
+                if s > normal:
+                    normal = s
+            if i == n0:
+                s = abs(rd - r) / face_weight
+                if s > normal:
+                    normal = s
+            ru, rd = rho[i, _reflect(j + 1, n1)], rho[i, _reflect(j - 1, n1)]
+            s = abs(ru + rd - 2 * r) / second_weight
+            if s > second:
+                second = s
+            if j == 0:
+                s = abs(ru - r) / face_weight
+                if s > normal:
+                    normal = s
+            if j == n1:
+                s = abs(rd - r) / face_weight
+                if s > normal:
+                    normal = s
+            q = normal / r
+            steep = q * q
+            d = delta0_in - (delta0_in - delta0_face) * steep / (steep + steepness2)
+            d0[i, j] = d
+            mask[i, j] = max(second, normal) > screen * d * r
+    # the neighbour growth of _grow (edge padding), counted first so that the outputs are allocated once
+    grown = np.empty(rho.shape, dtype=np.bool_)
+    count = 0
+    for i in range(n0 + 1):
+        for j in range(n1 + 1):
+            m = (mask[i, j] or mask[max(i - 1, 0), j] or mask[min(i + 1, n0), j]
+                 or mask[i, max(j - 1, 0)] or mask[i, min(j + 1, n1)])
+            grown[i, j] = m
+            count += m
+    rows = np.empty(count, dtype=np.int64)
+    delta0 = np.empty(count)
+    c = 0
+    for i in range(n0 + 1):
+        for j in range(n1 + 1):
+            if grown[i, j]:
+                rows[c] = i * (n1 + 1) + j
+                delta0[c] = d0[i, j]
+                c += 1
+    return rows, delta0
+
+
+def screen_rows(rho: np.ndarray, delta0: float, face_delta0: float, steepness: float, fraction: float):
+    """:func:`screen` (flat indices of the screened vertices and their delta0, equal to the last bit), in one
+    compiled call for a C-contiguous 2-D field of at least two vertices per axis, else by :func:`screen`.
+
+    Why: on small grids the Python around :func:`screen`'s two kernels (the padding axis, the allocations, the
+    growth test, the gather) cost more than their arithmetic (measured at 32^2: 37 us, of which 14 us the
+    kernel)."""
+    if rho.ndim != 2 or min(rho.shape) < 2 or rho.dtype != np.float64 or not rho.flags.c_contiguous:
+        return screen(rho, delta0, face_delta0, steepness, fraction)
+    return _screen_rows_2d(rho, 24.0, 4.0, float(delta0), float(face_delta0), float(steepness**2), float(fraction))
+
+
+@njit(**_JIT)
+def _positive(values):
+    for i in range(values.size):
+        x = values[i]
+        if not (x > 0 and x < np.inf):  # NaN fails
+            return False
+    return True
+
+
+def positive(values: np.ndarray) -> bool:
+    """Whether every value (a C-contiguous float array) is finite and positive: ``np.all(np.isfinite(values) &
+    (values > 0))`` in one pass, without its temporaries."""
+    return bool(_positive(values.reshape(-1)))
+
+
 @contextmanager
 def single_threaded(vertices: int):
     """Run numba's parallel kernels (controls, assembly) on one thread inside, on grids of fewer than
@@ -583,6 +688,8 @@ def warm_up() -> None:
         jump.flat[0] = 1e3  # a screened vertex: the neighbour growth (_grow) runs too
         for rho in (np.ones(v.shape), jump):
             screen(rho, 0.3, 0.05, 0.05, 0.08)
+            screen_rows(rho, 0.3, 0.05, 0.05, 0.08)
+        positive(jump)
         A = field.controls.reshape(-1, d, d)
         monotone_sum(A, np.arange(2), A[:2], np.ones((d, d)), True)
         monotone_rows(A, np.arange(2), A[:2], np.ones((d, d)), True)
@@ -594,6 +701,7 @@ def warm_up() -> None:
         for h in (np.full(d, 0.5), frozen):
             drift(np.zeros((v.size + 2**d, d)), np.ones(v.shape), rows, weights, rows[:1], np.zeros((d, 3, 2)), h,
                   np.zeros((v.size, d), dtype=np.bool_))
-            gauss_points(v[..., None] + np.zeros(d), diag, cp, cm, np.arange(2), np.zeros((d, 3, 2)), h)
+            gauss_points(v[..., None] + np.zeros(d), diag, cp, cm, np.arange(2), np.zeros((d, 3, 2)), h,
+                         (np.zeros(d), np.ones(d)))
         for parallel in (False, True):
             controls(diag, cp, cm, np.ones(v.shape), hessian=False, parallel=parallel)

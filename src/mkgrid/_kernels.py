@@ -16,6 +16,11 @@ upper bound of the face's maximum, beats the best so far (the others cannot
 win: the same controls, fewer roots); the per-vertex functions are inlined into
 the loop and their scratch arrays allocated once per chunk (measured, one
 thread, Examples 4-6 at 40^3: 0.78-0.82 of the time before, bit-identical).
+A face's controls are formed only where its value can win, and its start
+skips the two powers of its fallback where ``upper`` is provably the smaller
+(measured, one thread, Examples 4 and 6 at 80^3: the uncertified vertices --
+9 and 4 % of them, mostly on the boundary, nearly all searching the faces --
+in 0.61-0.65 of the time before, all vertices 0.83-0.90, bit-identical).
 """
 
 from __future__ import annotations
@@ -85,20 +90,25 @@ def _admissible_full(a, b, c, x, y, z, s0, s1, s2, tol):
     return s0 * (y * z - x * c) >= e and s1 * (x * z - y * b) >= e and s2 * (x * y - a * z) >= e
 
 
-@njit(cache=True)
-def _path_face(H, k, l, f, A, upper, M):
-    """Face with pair (k, l) zero and the two others free; fills A, returns mu.
+@njit(cache=True, inline="always")
+def _face_root(Hkk, Hll, Hmm, Hkm, Hlm, f, f13, upper):
+    """Value of the face with pair (k, l) zero and the two others free (``m`` the third index).
 
     ``upper`` is any value at least the face's maximum (a restricted maximum
-    is at most the unconstrained one), used as a start when it is the closer.
+    is at most the unconstrained one), used as a start when it is the closer;
+    ``f13`` is ``f ** (1 / 3)``.  Its controls, only where they are needed,
+    come from :func:`_face_controls`.
     """
-    m = 3 - k - l
-    Hkk, Hll, Hmm, Hkm, Hlm = H[k, k], H[l, l], H[m, m], H[k, m], H[l, m]
     lo_k = 0.5 * (Hkk + Hmm) - np.hypot(0.5 * (Hkk - Hmm), Hkm)
     lo_l = 0.5 * (Hll + Hmm) - np.hypot(0.5 * (Hll - Hmm), Hlm)
     lo = max(-lo_k, -lo_l)
-    bb = Hmm + lo
-    mu = min(upper, lo + max((2.0 * f * max(bb, 0.0)) ** 0.25, (2.0 * f) ** (1.0 / 3.0)))
+    if upper < lo + 1.25 * f13:
+        # 1.25 f^(1/3) < (2f)^(1/3) with a margin far above rounding, so the start below would be upper: the
+        # same start (bit-identical iterates) without its two powers, the usual case (upper is the closer)
+        mu = upper
+    else:
+        bb = Hmm + lo
+        mu = min(upper, lo + max((2.0 * f * max(bb, 0.0)) ** 0.25, (2.0 * f) ** (1.0 / 3.0)))
     for _ in range(60):
         dk = (Hkk + mu) * (Hmm + mu) - Hkm * Hkm
         dl = (Hll + mu) * (Hmm + mu) - Hlm * Hlm
@@ -107,15 +117,23 @@ def _path_face(H, k, l, f, A, upper, M):
         mu, done = _descend(mu, p=q, dp=dq)
         if done:
             break
-    for i in range(3):
-        for j in range(3):
-            M[i, j] = H[i, j]
-        M[i, i] += mu
-    M[k, l] = M[l, k] = Hkm * Hlm / (Hmm + mu)
-    _inverse_into(M[0, 0], M[1, 1], M[2, 2], M[0, 1], M[0, 2], M[1, 2], A)
+    return mu
+
+
+@njit(cache=True, inline="always")
+def _face_controls(a, b, c, x, y, z, k, l, Hkm, Hlm, Hmm, mu, A):
+    r"""Controls of the face (pair (k, l) zero, ``m`` the third index) at its value ``mu``: the inverse of
+    :math:`H + \mu I` with the (k, l) entry replaced by the eliminated :math:`H_{km} H_{lm} / (H_{mm} + \mu)`."""
+    e = Hkm * Hlm / (Hmm + mu)
+    if k == 0 and l == 1:
+        x = e
+    elif k == 0:
+        y = e
+    else:
+        z = e
+    _inverse_into(a + mu, b + mu, c + mu, x, y, z, A)
     A[k, l] = 0.0
     A[l, k] = 0.0
-    return mu
 
 
 @njit(cache=True, inline="always")
@@ -195,7 +213,7 @@ def _certified(a, b, c, cp, cm, f, f13, tol, best_A, best_H):
 
 
 @njit(cache=True, inline="always")
-def _vertex(d, cp, cm, f, tol, combos, faces, A, H, best_A, best_H, mus, oks, M):
+def _vertex(d, cp, cm, f, tol, combos, faces, A, best_A, best_H, mus, oks):
     """Exact discrete maximum at one vertex; returns (value, constrained)."""
     a, b, c = 1.0 + d[0], 1.0 + d[1], 1.0 + d[2]
     f13 = f ** (1.0 / 3.0)
@@ -259,16 +277,21 @@ def _vertex(d, cp, cm, f, tol, combos, faces, A, H, best_A, best_H, mus, oks, M)
                 upper = mus[qf]
                 if not upper > best:
                     continue  # the face's maximum is at most upper: it cannot win
+                # the controls only where the value can win (most faces' cannot)
                 if nz == 1:
-                    H[0, 0], H[1, 1], H[2, 2] = a, b, c
-                    H[0, 1] = H[1, 0] = x
-                    H[0, 2] = H[2, 0] = y
-                    H[1, 2] = H[2, 1] = z
-                    k, l = (0, 1) if s0 == 0 else ((0, 2) if s1 == 0 else (1, 2))
-                    mu = _path_face(H, k, l, f, A, upper, M)
+                    if s0 == 0:
+                        k, l, Hkk, Hll, Hmm, Hkm, Hlm = 0, 1, a, b, c, y, z
+                    elif s1 == 0:
+                        k, l, Hkk, Hll, Hmm, Hkm, Hlm = 0, 2, a, c, b, x, z
+                    else:
+                        k, l, Hkk, Hll, Hmm, Hkm, Hlm = 1, 2, b, c, a, x, y
+                    mu = _face_root(Hkk, Hll, Hmm, Hkm, Hlm, f, f13, upper)
+                    if mu > best:
+                        _face_controls(a, b, c, x, y, z, k, l, Hkm, Hlm, Hmm, mu, A)
                 else:
                     mu = _newton3(a, b, c, x, y, z, f, min(upper, _gershgorin_start(a, b, c, x, y, z, f13)))
-                    _inverse_into(a + mu, b + mu, c + mu, x, y, z, A)
+                    if mu > best:
+                        _inverse_into(a + mu, b + mu, c + mu, x, y, z, A)
                 if mu > best and _admissible(A, s0, s1, s2, tol):
                     best = mu
                     best_A[:, :] = A
@@ -291,13 +314,11 @@ def optimal_controls_3d(diag, cp, cm, f, sign_tol, combos, faces):
     for blk in prange((n + chunk - 1) // chunk):
         # scratch space once per chunk, not per vertex
         A = np.empty((3, 3))
-        H = np.empty((3, 3))
         mus = np.empty(8)
         oks = np.empty(8, dtype=np.bool_)
-        M = np.empty((3, 3))
         for i in range(blk * chunk, min(n, (blk + 1) * chunk)):
-            value[i], constrained[i] = _vertex(diag[i], cp[i], cm[i], f[i], sign_tol, combos, faces, A, H,
-                                               controls[i], hess[i], mus, oks, M)
+            value[i], constrained[i] = _vertex(diag[i], cp[i], cm[i], f[i], sign_tol, combos, faces, A,
+                                               controls[i], hess[i], mus, oks)
     return value, controls, hess, constrained
 
 

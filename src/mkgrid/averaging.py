@@ -119,13 +119,15 @@ def extended_density(density, points: np.ndarray, bounds=None) -> np.ndarray:
 GRADIENT_CHUNK = _pointwise.CHUNK
 
 
-def extended_gradient(density, points: np.ndarray, step, bounds=None) -> np.ndarray:
+def extended_gradient(density, points: np.ndarray, step, bounds=None, *, inside: bool = False) -> np.ndarray:
     """∇ρ′ of the reflected extension: ∇ρ′ at the reflected point, its sign flipped per reflection.
 
     ∇ρ′ is the density's own ``gradient`` where it has one, else central
     differences with ``step`` (one per axis, or one number) inside the box,
     one-sided within ``step`` of a face (a difference across the face would
-    see the kink of the extension).  ``bounds`` as for :func:`extended_density`.
+    see the kink of the extension).  ``bounds`` as for :func:`extended_density`;
+    ``inside=True`` where the caller knows that every point lies in the box
+    (then the box test is skipped: the same values).
 
     Without the density's own gradient the points are taken in chunks of
     :data:`GRADIENT_CHUNK` ``/ 2d``: each chunk's ``2d`` shifted copies are evaluated
@@ -142,14 +144,14 @@ def extended_gradient(density, points: np.ndarray, step, bounds=None) -> np.ndar
     safe = getattr(density, "thread_safe", False)
     if getattr(density, "has_gradient", False):
         if points.size < d * _pointwise.THRESHOLD or not safe:
-            if _all_inside(points, lower, upper):
+            if inside or _all_inside(points, lower, upper):
                 return 1.0 * density.gradient(points)
             return _reflection_sign(points, lower, upper) * density.gradient(reflect_into_box(points, lower, upper))
-        return _chunked_gradient(density, points, lower, upper)
+        return _chunked_gradient(density, points, lower, upper, inside)
     steps = np.broadcast_to(np.asarray(step, dtype=float), (d,))
     flat = points.reshape(-1, d)
     out = np.empty(flat.shape)
-    reflect = not _all_inside(points, lower, upper)
+    reflect = not (inside or _all_inside(points, lower, upper))
 
     def chunk(start: int, stop: int) -> None:
         part = flat[start:stop]
@@ -174,13 +176,14 @@ def extended_gradient(density, points: np.ndarray, step, bounds=None) -> np.ndar
     return out.reshape(points.shape)
 
 
-def _chunked_gradient(density, points: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+def _chunked_gradient(density, points: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                      inside: bool = False) -> np.ndarray:
     """The exact-gradient branch of :func:`extended_gradient` for a ``thread_safe`` density, in chunks of
     :data:`mkgrid._pointwise.CHUNK` points on numba's threads: the same values as one call."""
     d = points.shape[-1]
     flat = points.reshape(-1, d)
     out = np.empty(flat.shape)
-    reflect = not _all_inside(points, lower, upper)
+    reflect = not (inside or _all_inside(points, lower, upper))
 
     def chunk(start: int, stop: int) -> None:
         part = flat[start:stop]
@@ -280,6 +283,9 @@ class DualCellDensity:
     points: np.ndarray | None = None
     #: the weights ``(1 - g', g + g' rho'/mean)`` of the derivatives at the screened vertices, where computed
     weights: tuple | None = None
+    #: whether the moved vertices and the Gauss points all lie in the density's box, where known (then the
+    #: linearisation evaluates the gradient there without a box test of its own); False where not known
+    inside: bool = False
 
 
 class DualCellAverage:
@@ -343,9 +349,9 @@ class DualCellAverage:
 
     def _screened(self, rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Flat indices of the vertices where the Gauss mean is computed, and their delta0 (compiled where numba
-        is installed: :func:`mkgrid._evaluate.screen`, the same arithmetic as :meth:`_screened_numpy`)."""
+        is installed: :func:`mkgrid._evaluate.screen_rows`, the same arithmetic as :meth:`_screened_numpy`)."""
         if self.compiled:
-            return _evaluate.screen(rho, self.delta0, self.face_delta0, FACE_STEEPNESS, self.screen)
+            return _evaluate.screen_rows(rho, self.delta0, self.face_delta0, FACE_STEEPNESS, self.screen)
         return self._screened_numpy(rho)
 
     def _screened_numpy(self, rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -396,22 +402,29 @@ class DualCellAverage:
         from; then it is formed only at the vertices that need it.
         """
         h, d = self.grid.spacing, self.grid.dim
-        rho = self._density(vertices)
+        lower, upper = self._bounds
+        # the box test once: its answer also spares the linearisation's (DualCellDensity.inside)
+        inside = _all_inside(vertices, lower, upper)
+        rho = self.density(vertices if inside else reflect_into_box(vertices, lower, upper))
         screened, delta0 = self._screened(rho)
         empty = np.zeros(0)
         if screened.size == 0:
             return DualCellDensity(rho, 0, screened, empty, empty, empty, np.zeros((0, d, d)), np.zeros((2**d, 0, d)),
-                                   (empty, empty) if self.compiled else None)
+                                   (empty, empty) if self.compiled else None, inside)
         if isinstance(H, tuple) and self.compiled:
-            points, HS = _evaluate.gauss_points(vertices, *H, screened, self._table, h)
+            # the Gauss points' box test in the kernel that writes them
+            points, HS, gauss_inside = _evaluate.gauss_points(vertices, *H, screened, self._table, h, self._bounds)
+            values = self.density(points if gauss_inside else reflect_into_box(points, lower, upper))
+            averaged, centre, mean, weights = _evaluate.blend(rho, screened, delta0, values)
+            return DualCellDensity(rho, averaged, screened, delta0, centre, mean, HS, points, weights,
+                                   inside and gauss_inside)
+        V = vertices.reshape(-1, d)[screened]
+        if isinstance(H, tuple):
+            diag, cp, cm = (a.reshape(-1, a.shape[-1])[screened] for a in H)
+            HS = central_hessian(diag, cp, cm)
         else:
-            V = vertices.reshape(-1, d)[screened]
-            if isinstance(H, tuple):
-                diag, cp, cm = (a.reshape(-1, a.shape[-1])[screened] for a in H)
-                HS = central_hessian(diag, cp, cm)
-            else:
-                HS = H.reshape(-1, d, d)[screened]
-            points = V + _offsets(HS, self._nodes(screened), h)
+            HS = H.reshape(-1, d, d)[screened]
+        points = V + _offsets(HS, self._nodes(screened), h)
         # every Gauss point of every screened vertex in one call of the density
         values = self._density(points)
         if self.compiled:
@@ -436,7 +449,7 @@ class DualCellAverage:
         points = vertices.reshape(-1, d)
         if use.size:
             points = np.concatenate([points, dual.points[:, use].reshape(-1, d)])
-        grad = extended_gradient(self.density, points, h * GRADIENT_STEP, self._bounds)
+        grad = extended_gradient(self.density, points, h * GRADIENT_STEP, self._bounds, inside=dual.inside)
         return _evaluate.drift(grad, weight, dual.screened, dual.weights, use, self._table, h, normal)
 
     def derivatives(self, vertices: np.ndarray, dual: DualCellDensity) -> tuple[np.ndarray, np.ndarray]:

@@ -458,6 +458,10 @@ class Density:
             view = np.asarray(c, dtype=float).view()
             view.setflags(write=False)
             views.append(view)
+        return self._evaluate_views(views)
+
+    def _evaluate_views(self, views: list[np.ndarray]) -> np.ndarray:
+        """:meth:`evaluate` at read-only float coordinate arrays ``views`` (made so by the caller)."""
         shape = views[0].shape if views else ()
         if any(v.shape != shape for v in views):
             shape = None
@@ -503,8 +507,11 @@ class Density:
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
         """Values at points shaped ``(..., d)``."""
-        points = np.asarray(points, dtype=float)
-        return self.evaluate(*(points[..., k] for k in range(self.dim)))
+        # one read-only view, whose columns are read-only views themselves: :meth:`evaluate`'s three calls per
+        # coordinate once (a small grid's solve calls its density some 25 times)
+        view = np.asarray(points, dtype=float).view()
+        view.setflags(write=False)
+        return self._evaluate_views([view[..., k] for k in range(self.dim)])
 
     # -- data sources (mkgrid.sources) ------------------------------------
 

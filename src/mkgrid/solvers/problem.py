@@ -120,7 +120,10 @@ class Problem:
             rho = dual.value
         else:
             rho = extended_density(self.density, vertices)
-        if not np.all(np.isfinite(rho) & (rho > 0)):
+        # one compiled pass where numba is installed: NumPy's test is three passes and two temporaries
+        ok = _evaluate.positive(rho) if _evaluate is not None and rho.flags.c_contiguous and rho.dtype == np.float64 \
+            else np.all(np.isfinite(rho) & (rho > 0))
+        if not ok:
             self.density.check_values(rho, vertices, " (near a moved vertex)")
         f = 1.0 / rho
         if _evaluate is not None:
