@@ -174,7 +174,10 @@ def _forcing(res_max: float, tol: float) -> float:
     (about 0.03 on Example 4 at 80^3), far more than a linear solve to :math:`r` leaves, so :math:`r^2` over-solved
     it.  Measured 2026-12-13 (2 cores AMD EPYC, best of 3 side by side in one process): the same Newton steps on
     Examples 1, 3-6 from 32^2 to 512^2 and 80^3, one or two BiCGSTAB iterations fewer, 4-12 % less wall time
-    (Example 4 at 80^3 1.73 -> 1.61 s, Example 1 at 512^2 0.41 -> 0.36 s)."""
+    (Example 4 at 80^3 1.73 -> 1.61 s, Example 1 at 512^2 0.41 -> 0.36 s).  One borderline case takes a step more:
+    Example 1 at 80^2, whose second fine step now ends at 1.01e-5 against tol = 1e-5 (8.6e-6 before), 0.024 ->
+    0.026 s; a forcing of :math:`r^2` once :math:`r^2 < tol` (the step expected to be the last) would keep it,
+    not yet measured on the rest."""
     return min(1e-2, max(res_max, 0.1 * tol / res_max, 1e-10))
 
 
