@@ -12,15 +12,8 @@ from mkgrid.grid import Grid
 _evaluate = pytest.importorskip("mkgrid._evaluate")
 
 
-def _rough(dim, seed):
-    rng = np.random.default_rng(seed)
-    c = rng.uniform(0.3, 0.7, dim)
-
-    def fn(*x):
-        r2 = sum((xi - ci) ** 2 for xi, ci in zip(x, c))
-        return 1 + 40 * x[0] + 300 * np.exp(-r2 / 0.01) + 0.3 * np.sin(9 * x[-1])
-
-    return Density(fn, dim)
+# the density of tests/test_evaluate.py: a steep face layer, a peak and ripples (faces, screening, growth active)
+from test_evaluate import _rough_density as _rough  # noqa: E402
 
 
 @pytest.mark.parametrize("cells", [(2, 2), (2, 5), (7, 3), (16, 16), (33, 20)])
