@@ -170,15 +170,16 @@ def _forcing(res_max: float, tol: float) -> float:
     r"""The relative tolerance of a Newton step's linear solve: Eisenstat-Walker-type forcing, loose far from the
     solution, never tighter than what the stopping test needs.
 
-    Why :math:`\eta = r` rather than :math:`r^2`: the first fine-grid step's residual falls by its nonlinear part
-    (about 0.03 on Example 4 at 80^3), far more than a linear solve to :math:`r` leaves, so :math:`r^2` over-solved
-    it.  Measured 2026-12-13 (2 cores AMD EPYC, best of 3 side by side in one process): the same Newton steps on
-    Examples 1, 3-6 from 32^2 to 512^2 and 80^3, one or two BiCGSTAB iterations fewer, 4-12 % less wall time
-    (Example 4 at 80^3 1.73 -> 1.61 s, Example 1 at 512^2 0.41 -> 0.36 s).  One borderline case takes a step more:
-    Example 1 at 80^2, whose second fine step now ends at 1.01e-5 against tol = 1e-5 (8.6e-6 before), 0.024 ->
-    0.026 s; a forcing of :math:`r^2` once :math:`r^2 < tol` (the step expected to be the last) would keep it,
-    not yet measured on the rest."""
-    return min(1e-2, max(res_max, 0.1 * tol / res_max, 1e-10))
+    :math:`\eta = \min(10^{-2}, \max(\eta_0, 0.1\,tol/r))` with :math:`\eta_0 = r` while :math:`r^2 \ge tol` and
+    :math:`\eta_0 = r^2` once :math:`r^2 < tol`.  Why: far from the solution the step's residual falls by its
+    nonlinear part (about 0.03 on Example 4's first fine step at 80^3), far more than a linear solve to :math:`r`
+    leaves, so :math:`r^2` over-solved it; the step expected to be the last (quadratic convergence gives about
+    :math:`r^2 < tol`) must not be held above tol by its linear error (with :math:`r` throughout, Example 1 at 80^2
+    took a third fine step, its second ending at 1.01e-5 against tol = 1e-5).  Measured 2026-12-13 (2 cores AMD
+    EPYC, best of 3 side by side in one process) against :math:`r^2` throughout: the same Newton steps on Examples
+    1, 3-6 from 32^2 to 512^2 and at 80^3, Example 4 at 80^3 1.73 -> 1.46 s, Example 1 at 512^2 0.41 -> 0.36 s,
+    Example 6 at 80^3 3.87 -> 3.5 s."""
+    return min(1e-2, max(res_max if res_max * res_max >= tol else res_max * res_max, 0.1 * tol / res_max, 1e-10))
 
 
 #: shift of the multigrid variant of the null-space step (operator scale: the
