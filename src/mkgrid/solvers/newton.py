@@ -176,9 +176,9 @@ def _forcing(res_max: float, tol: float) -> float:
     leaves, so :math:`r^2` over-solved it; the step expected to be the last (quadratic convergence gives about
     :math:`r^2 < tol`) must not be held above tol by its linear error (with :math:`r` throughout, Example 1 at 80^2
     took a third fine step, its second ending at 1.01e-5 against tol = 1e-5).  Measured 2026-12-13 (2 cores AMD
-    EPYC, best of 3 side by side in one process) against :math:`r^2` throughout: the same Newton steps on Examples
-    1, 3-6 from 32^2 to 512^2 and at 80^3, Example 4 at 80^3 1.73 -> 1.46 s, Example 1 at 512^2 0.41 -> 0.36 s,
-    Example 6 at 80^3 3.87 -> 3.5 s."""
+    EPYC, best of 3 side by side in one process, two runs): the same Newton steps on Examples 1, 3-6 from 32^2 to
+    512^2 and at 80^3; :math:`r^2 \to r`: Example 4 at 80^3 1.73 -> 1.61 s, Example 1 at 512^2 0.41 -> 0.36 s;
+    :math:`r \to` this rule: Example 4 at 80^3 1.53 -> 1.46 s, Example 1 at 80^2 0.027 -> 0.023 s."""
     return min(1e-2, max(res_max if res_max * res_max >= tol else res_max * res_max, 0.1 * tol / res_max, 1e-10))
 
 
