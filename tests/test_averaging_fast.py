@@ -67,7 +67,7 @@ def test_gauss_points_box_test_equals_inside(cells):
     vertices, diag, cp, cm = _evaluate.differences(v, g.coordinates, _evaluate.spacing_constants(g.spacing))
     table = DualCellAverage(g, _rough(d, 5))._table
     rows = np.arange(g.size, dtype=np.int64)
-    points, hessians = _evaluate.gauss_points(vertices, diag, cp, cm, rows, table, g.spacing)
+    points, hessians, _ = _evaluate.gauss_points(vertices, diag, cp, cm, rows, table, g.spacing)
     boxes = ((np.zeros(d), np.ones(d)), (np.full(d, 0.01), np.ones(d)), (np.full(d, -1.0), np.full(d, 2.0)))
     for lower, upper in boxes:
         p2, h2, inside = _evaluate.gauss_points(vertices, diag, cp, cm, rows, table, g.spacing, (lower, upper))

@@ -123,7 +123,7 @@ def test_gauss_points_equal_the_numpy_offsets(cells, box):
     avg = DualCellAverage(g, _rough_density(g.dim, 2))
     rows = np.arange(0, g.size, 3)
     xi = avg._nodes(rows)
-    points, hessians = _evaluate.gauss_points(vertices, diag, cp, cm, rows, avg._table, g.spacing)
+    points, hessians, _ = _evaluate.gauss_points(vertices, diag, cp, cm, rows, avg._table, g.spacing)
     flat = [a.reshape(-1, a.shape[-1])[rows] for a in (diag, cp, cm)]
     ref_h = central_hessian(*flat)
     assert np.array_equal(hessians, ref_h)

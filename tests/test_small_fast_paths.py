@@ -71,17 +71,23 @@ def test_operator_data_out():
 
 
 def test_hierarchy_size_cached():
-    """The cached hierarchy size of MultigridSolver.stencil_buffer is _vcycle's own."""
+    """The hierarchy size MultigridSolver.stencil_buffer asks at every Newton step comes from the cached layout,
+    equal to the layout computed afresh, and a second call is a cache hit."""
     from mkgrid import _vcycle
     from mkgrid._assembly import stencil_codes
-    from mkgrid.linalg import _hierarchy_size, coarsening_levels
+    from mkgrid.linalg import coarsening_levels
     from mkgrid.stencils import offsets
 
     for cells in ((64, 64), (16, 32), (8, 8, 8)):
         d = len(cells)
         codes = stencil_codes(d, offsets(d))
         seq = coarsening_levels(cells, tuple(1.0 / c for c in cells))
-        assert _hierarchy_size(cells, tuple(seq), codes.tobytes()) == _vcycle.hierarchy_size(cells, seq, codes)
+        key = (cells, tuple((tuple(c), tuple(a)) for c, a in seq), tuple(int(c) for c in codes))
+        fresh = _vcycle._layout.__wrapped__(*key)
+        assert _vcycle.hierarchy_size(cells, seq, codes) == int(fresh[-2][-1])
+        hits = _vcycle._layout.cache_info().hits
+        assert _vcycle.hierarchy_size(cells, seq, codes) == int(fresh[-2][-1])
+        assert _vcycle._layout.cache_info().hits == hits + 1
 
 
 @pytest.mark.parametrize("number, n", [(1, 32), (2, 16), (3, 24)])

@@ -438,9 +438,10 @@ def gauss_points(vertices: np.ndarray, diag: np.ndarray, cp: np.ndarray, cm: np.
     :class:`mkgrid.averaging.DualCellAverage` compute with NumPy, by the same operations.
 
     ``vertices`` is shaped ``grid.shape + (d,)``; ``table`` holds per axis the two nodes of every index along it,
-    ``(d, max cells + 1, 2)`` (:func:`mkgrid.averaging._node_tables`).  With ``bounds`` (the box's lower and upper
-    corners, float arrays) a third value is returned: whether every point lies in the closed box and at least one
-    point is there (:func:`inside` of the points), found while the points are written (no second pass, no call).
+    ``(d, max cells + 1, 2)`` (:func:`mkgrid.averaging._node_tables`).  The third value: whether every point lies
+    in the closed box ``bounds`` (its lower and upper corners, float arrays; default unbounded, so: whether every
+    point is finite) and at least one point is there (:func:`inside` of the points), found while the points are
+    written (no second pass, no call).
     """
     d = vertices.shape[-1]
     shape = np.array(vertices.shape[:-1], dtype=np.int64)
@@ -450,8 +451,6 @@ def gauss_points(vertices: np.ndarray, diag: np.ndarray, cp: np.ndarray, cm: np.
     lower, upper = _NO_BOX if bounds is None else bounds
     inside = _gauss_points(*flat, np.ascontiguousarray(rows, dtype=np.int64), table, shape,
                            np.asarray(h, dtype=float), lower, upper, points, hessians)
-    if bounds is None:
-        return points, hessians
     return points, hessians, bool(inside) and rows.size > 0
 
 

@@ -105,13 +105,16 @@ def _all_inside(points: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> boo
                for k in range(points.shape[-1]))
 
 
-def extended_density(density, points: np.ndarray, bounds=None) -> np.ndarray:
+def extended_density(density, points: np.ndarray, bounds=None, *, inside: bool | None = None) -> np.ndarray:
     """ρ′ at ``points`` (shape ``(..., d)``), extended outside the density's box by even reflection.
 
-    ``bounds`` are the box's lower and upper corners, where the caller has them (default: the density's box).
+    ``bounds`` are the box's lower and upper corners, where the caller has them (default: the density's box);
+    ``inside``, where the caller knows whether every point lies in the box (default: tested here).
     """
     lower, upper = _bounds(density) if bounds is None else bounds
-    return density(points if _all_inside(points, lower, upper) else reflect_into_box(points, lower, upper))
+    if inside is None:
+        inside = _all_inside(points, lower, upper)
+    return density(points if inside else reflect_into_box(points, lower, upper))
 
 
 #: shifted points per chunk of :func:`extended_gradient` (``2d`` per point): one cache-sized call of the
@@ -142,26 +145,31 @@ def extended_gradient(density, points: np.ndarray, step, bounds=None, *, inside:
     lower, upper = _bounds(density) if bounds is None else bounds
     d = points.shape[-1]
     safe = getattr(density, "thread_safe", False)
+    reflect = not (inside or _all_inside(points, lower, upper))
     if getattr(density, "has_gradient", False):
         if points.size < d * _pointwise.THRESHOLD or not safe:
-            if inside or _all_inside(points, lower, upper):
-                return 1.0 * density.gradient(points)
-            return _reflection_sign(points, lower, upper) * density.gradient(reflect_into_box(points, lower, upper))
-        return _chunked_gradient(density, points, lower, upper, inside)
+            return _exact_gradient(density, points, lower, upper, reflect)
+        flat = points.reshape(-1, d)
+        out = np.empty(flat.shape)
+
+        def exact(start: int, stop: int) -> None:
+            out[start:stop] = _exact_gradient(density, flat[start:stop], lower, upper, reflect)
+
+        _pointwise.map_chunks(exact, flat.shape[0], workers=_pointwise.threads())
+        return out.reshape(points.shape)
     steps = np.broadcast_to(np.asarray(step, dtype=float), (d,))
     flat = points.reshape(-1, d)
     out = np.empty(flat.shape)
-    reflect = not (inside or _all_inside(points, lower, upper))
 
-    def chunk(start: int, stop: int) -> None:
+    def differences(start: int, stop: int) -> None:
         part = flat[start:stop]
-        inside = reflect_into_box(part, lower, upper) if reflect else part
-        # shifted[0, k] = inside moved up along axis k (not past the face), shifted[1, k] down
-        shifted = np.empty((2, d) + inside.shape)
-        shifted[...] = inside
+        base = reflect_into_box(part, lower, upper) if reflect else part
+        # shifted[0, k] = base moved up along axis k (not past the face), shifted[1, k] down
+        shifted = np.empty((2, d) + base.shape)
+        shifted[...] = base
         for k in range(d):
-            shifted[0, k, :, k] = np.minimum(inside[:, k] + steps[k], upper[k])
-            shifted[1, k, :, k] = np.maximum(inside[:, k] - steps[k], lower[k])
+            shifted[0, k, :, k] = np.minimum(base[:, k] + steps[k], upper[k])
+            shifted[1, k, :, k] = np.maximum(base[:, k] - steps[k], lower[k])
         values = density(shifted)
         res = out[start:stop]
         for k in range(d):
@@ -172,29 +180,16 @@ def extended_gradient(density, points: np.ndarray, step, bounds=None, *, inside:
     n, size = flat.shape[0], max(1, GRADIENT_CHUNK // (2 * d))
     # numba's thread count costs 11 us to ask: only where there are chunks to share
     workers = _pointwise.threads() if n > size and safe else 1
-    _pointwise.map_chunks(chunk, n, chunk=size, workers=workers)
+    _pointwise.map_chunks(differences, n, chunk=size, workers=workers)
     return out.reshape(points.shape)
 
 
-def _chunked_gradient(density, points: np.ndarray, lower: np.ndarray, upper: np.ndarray,
-                      inside: bool = False) -> np.ndarray:
-    """The exact-gradient branch of :func:`extended_gradient` for a ``thread_safe`` density, in chunks of
-    :data:`mkgrid._pointwise.CHUNK` points on numba's threads: the same values as one call."""
-    d = points.shape[-1]
-    flat = points.reshape(-1, d)
-    out = np.empty(flat.shape)
-    reflect = not (inside or _all_inside(points, lower, upper))
-
-    def chunk(start: int, stop: int) -> None:
-        part = flat[start:stop]
-        if reflect:
-            out[start:stop] = _reflection_sign(part, lower, upper) * density.gradient(reflect_into_box(part, lower,
-                                                                                                      upper))
-        else:
-            out[start:stop] = density.gradient(part)
-
-    _pointwise.map_chunks(chunk, flat.shape[0], workers=_pointwise.threads())
-    return out.reshape(points.shape)
+def _exact_gradient(density, points: np.ndarray, lower: np.ndarray, upper: np.ndarray, reflect: bool) -> np.ndarray:
+    """The density's own gradient at ``points`` (a new array), at their reflections into the box with the signs
+    flipped per reflection where ``reflect``: one piece of :func:`extended_gradient`, whole or per chunk."""
+    if reflect:
+        return _reflection_sign(points, lower, upper) * density.gradient(reflect_into_box(points, lower, upper))
+    return 1.0 * density.gradient(points)
 
 
 def _reflection_sign(points: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
@@ -344,9 +339,6 @@ class DualCellAverage:
         #: whether the compiled kernels (:mod:`mkgrid._evaluate`) are used; else the NumPy reference
         self.compiled = _evaluate is not None
 
-    def _density(self, points: np.ndarray) -> np.ndarray:
-        return extended_density(self.density, points, self._bounds)
-
     def _screened(self, rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Flat indices of the vertices where the Gauss mean is computed, and their delta0 (compiled where numba
         is installed: :func:`mkgrid._evaluate.screen_rows`, the same arithmetic as :meth:`_screened_numpy`)."""
@@ -402,34 +394,32 @@ class DualCellAverage:
         from; then it is formed only at the vertices that need it.
         """
         h, d = self.grid.spacing, self.grid.dim
-        lower, upper = self._bounds
         # the box test once: its answer also spares the linearisation's (DualCellDensity.inside)
-        inside = _all_inside(vertices, lower, upper)
-        rho = self.density(vertices if inside else reflect_into_box(vertices, lower, upper))
+        inside = _all_inside(vertices, *self._bounds)
+        rho = extended_density(self.density, vertices, self._bounds, inside=inside)
         screened, delta0 = self._screened(rho)
         empty = np.zeros(0)
         if screened.size == 0:
             return DualCellDensity(rho, 0, screened, empty, empty, empty, np.zeros((0, d, d)), np.zeros((2**d, 0, d)),
                                    (empty, empty) if self.compiled else None, inside)
+        gauss_inside = None  # unknown: tested with the evaluation
         if isinstance(H, tuple) and self.compiled:
             # the Gauss points' box test in the kernel that writes them
             points, HS, gauss_inside = _evaluate.gauss_points(vertices, *H, screened, self._table, h, self._bounds)
-            values = self.density(points if gauss_inside else reflect_into_box(points, lower, upper))
-            averaged, centre, mean, weights = _evaluate.blend(rho, screened, delta0, values)
-            return DualCellDensity(rho, averaged, screened, delta0, centre, mean, HS, points, weights,
-                                   inside and gauss_inside)
-        V = vertices.reshape(-1, d)[screened]
-        if isinstance(H, tuple):
-            diag, cp, cm = (a.reshape(-1, a.shape[-1])[screened] for a in H)
-            HS = central_hessian(diag, cp, cm)
         else:
-            HS = H.reshape(-1, d, d)[screened]
-        points = V + _offsets(HS, self._nodes(screened), h)
+            V = vertices.reshape(-1, d)[screened]
+            if isinstance(H, tuple):
+                diag, cp, cm = (a.reshape(-1, a.shape[-1])[screened] for a in H)
+                HS = central_hessian(diag, cp, cm)
+            else:
+                HS = H.reshape(-1, d, d)[screened]
+            points = V + _offsets(HS, self._nodes(screened), h)
         # every Gauss point of every screened vertex in one call of the density
-        values = self._density(points)
+        values = extended_density(self.density, points, self._bounds, inside=gauss_inside)
         if self.compiled:
             averaged, centre, mean, weights = _evaluate.blend(rho, screened, delta0, values)
-            return DualCellDensity(rho, averaged, screened, delta0, centre, mean, HS, points, weights)
+            return DualCellDensity(rho, averaged, screened, delta0, centre, mean, HS, points, weights,
+                                   inside and bool(gauss_inside))
         mean = _gauss_sum(values) / 2**d
         centre = rho.reshape(-1)[screened]
         delta = 1.0 - centre / mean

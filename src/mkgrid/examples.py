@@ -117,7 +117,7 @@ def _spiral3_gradient(p):
     :math:`\theta`) and the gradient grows like :math:`r/\varrho`; it only steers the Newton step (the drift of
     the linearisation), not the discrete equation, so within :data:`SPIRAL_LINE_TAPER` of the line it is scaled
     by :math:`\varrho/\delta` and is zero on the line: bounded, as the quarter-cell differences it replaces were
-    (measured at 80^3: the same 5 Newton steps, the assembly 1.9x cheaper, vertices equal to 2e-10).
+    (measured at 80^3 on one thread: the same 5 Newton steps, the assembly 2.1x cheaper, vertices equal to 3e-10).
     """
     X, Y, Z = p[..., 0] - 0.7, p[..., 1] - 0.5, p[..., 2] - 0.3
     rho2 = X * X + Y * Y

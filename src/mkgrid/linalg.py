@@ -178,16 +178,6 @@ class DirectSolver:
         return solve
 
 
-@lru_cache(maxsize=32)
-def _hierarchy_size(cells: tuple, sequence: tuple, codes: bytes) -> int:
-    """:func:`mkgrid._vcycle.hierarchy_size` of the finest ``codes`` (their int64 bytes), cached: it forms the layout
-    of every level in Python (measured at 64^2: 0.5 ms, a fifth of a Newton step's V-cycle work), and
-    :meth:`MultigridSolver.stencil_buffer` asks it at every Newton step for the same grid."""
-    from ._vcycle import hierarchy_size
-
-    return hierarchy_size(cells, list(sequence), np.frombuffer(codes, dtype=np.int64))
-
-
 def _prolongation_1d(nc: int) -> sp.csr_matrix:
     """Linear interpolation from ``nc + 1`` coarse to ``2 nc + 1`` fine vertices."""
     nf = 2 * nc
@@ -450,7 +440,9 @@ class MultigridSolver:
         no two generations of the matrix or the hierarchy are ever held.  Else a new array.
         """
         cells, sequence = self._grid()
-        size = _hierarchy_size(cells, tuple(sequence), np.asarray(codes, dtype=np.int64).tobytes())
+        from ._vcycle import hierarchy_size
+
+        size = hierarchy_size(cells, sequence, codes)  # its layout is cached per grid (_vcycle._hierarchy_layout)
         h = self._stencil
         if h is not None and h._vals is not None and h._vals.size == size and np.array_equal(h._codes[0], codes):
             return h._vals

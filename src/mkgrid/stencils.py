@@ -365,7 +365,8 @@ class StencilPattern:
         return sp.csr_matrix((data, self.indices, self.indptr), shape=(n, n))
 
     def operator(self, controls: np.ndarray, h, drift: np.ndarray | None = None, scheme: str = "upwind",
-                 shift: float = 0.0, pin: int | None = None, kernels: str = "auto") -> sp.csr_matrix:
+                 shift: float = 0.0, pin: int | None = None, kernels: str = "auto",
+                 out: sp.csr_matrix | None = None) -> sp.csr_matrix:
         r"""Assembled :math:`L_A` (+ the drift term) + ``shift`` I, the diagonal of row ``pin`` doubled.
 
         Parameters as :func:`operator_coefficients` (``controls`` shaped
@@ -375,7 +376,10 @@ class StencilPattern:
         pass, with the same rounding as the ``"numpy"`` reference
         (:func:`operator_coefficients` + :meth:`assemble`, then the shift and
         the pin), tested to agree.  The compiled matrix shares ``indptr`` and
-        ``indices`` with the pattern (read-only; no copy).
+        ``indices`` with the pattern (read-only; no copy).  ``out``: a matrix
+        this method returned on the compiled path, whose values are overwritten
+        and which is returned (no allocation, no SciPy construction); ignored by
+        the NumPy path.
         """
         if kernels not in ("auto", "numpy", "numba"):
             raise ValueError(f"kernels must be 'auto', 'numpy' or 'numba', got {kernels!r}")
@@ -392,8 +396,9 @@ class StencilPattern:
 
         data = operator_data(self.grid.cells, offsets(d), self.indptr, self.diagonal,
                              controls.reshape(n, d, d), as_spacing(h, d),
-                             None if drift is None else drift.reshape(n, d), scheme, shift, pin)
-        return self.csr(data)
+                             None if drift is None else drift.reshape(n, d), scheme, shift, pin,
+                             out=None if out is None else out.data)
+        return self.csr(data) if out is None else out
 
     def csr(self, data: np.ndarray) -> sp.csr_matrix:
         """The CSR matrix of values ``data`` (one per entry) on this pattern, sharing its index arrays where

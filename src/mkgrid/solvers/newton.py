@@ -266,7 +266,7 @@ def _null_space_step(problem: Problem, st: State, opts, solver, rhs, rtol, carry
     if opts.linearize_density and exact:
         K = problem.newton_matrix(st, pin=True)  # the direct solver never reads the monotone matrix
     elif opts.linearize_density:
-        K, M = problem.newton_matrices(st, pin=exact, shift=shift)
+        K, M = problem.newton_matrices(st, shift=shift)
     else:
         K, M = problem.matrix(st, pin=exact, shift=shift), None
     if exact:

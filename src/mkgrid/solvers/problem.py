@@ -235,17 +235,21 @@ class Problem:
         """
         t = time.perf_counter()
         c, C = self._linearisation(state)
-        controls = state.field.controls
         M = self._monotone_matrix(state, c, C, shift, pin)
-        full = controls
-        if C is not None and C[0].size:
-            d = self.grid.dim
-            full = controls.copy()
-            full.reshape(-1, d, d)[C[0]] += C[1]
-        K = self.pattern.operator(full, self.grid.spacing, c, scheme="central", shift=shift,
-                                  pin=self.pin if pin else None)
+        K = self.pattern.operator(self._corrected(state.field.controls, C), self.grid.spacing, c, scheme="central",
+                                  shift=shift, pin=self.pin if pin else None)
         self.timer.assembly += time.perf_counter() - t
         return K, (None if np.array_equal(K.data, M.data) else M)
+
+    def _corrected(self, controls: np.ndarray, C) -> np.ndarray:
+        """The controls with the correction ``C`` of :meth:`_linearisation` added in full (a copy where it has
+        rows; else the controls themselves)."""
+        if C is None or not C[0].size:
+            return controls
+        d = self.grid.dim
+        full = controls.copy()
+        full.reshape(-1, d, d)[C[0]] += C[1]
+        return full
 
     def newton_matrix(self, state: State, *, pin: bool = False):
         r"""The exact derivative :math:`K` of :meth:`newton_matrices` alone (no shift), without the monotone matrix.
@@ -259,25 +263,9 @@ class Problem:
         """
         t = time.perf_counter()
         c, C = self._linearisation(state)
-        full = state.field.controls
-        d, n = self.grid.dim, self.grid.size
-        if C is not None and C[0].size:
-            full = full.copy()
-            full.reshape(-1, d, d)[C[0]] += C[1]
-        pin_row = self.pin if pin else None
-        if self._constants is None or d not in (2, 3):
-            K = self.pattern.operator(full, self.grid.spacing, c, scheme="central", pin=pin_row)
-        else:
-            from .._assembly import operator_data
-            from ..stencils import offsets
-
-            p = self.pattern
-            data = operator_data(self.grid.cells, offsets(d), p.indptr, p.diagonal, full.reshape(n, d, d),
-                                 self.grid.spacing, c.reshape(n, d), "central", 0.0, pin_row,
-                                 out=None if self._exact is None else self._exact.data)
-            if self._exact is None:
-                self._exact = p.csr(data)
-            K = self._exact
+        # the compiled path overwrites the values of the last call's matrix (the NumPy path makes a new one)
+        K = self._exact = self.pattern.operator(self._corrected(state.field.controls, C), self.grid.spacing, c,
+                                                scheme="central", pin=self.pin if pin else None, out=self._exact)
         self.timer.assembly += time.perf_counter() - t
         return K
 
