@@ -253,3 +253,90 @@ def test_errors():
         pattern(g).operator(A, g.spacing, pin=g.size)
     with pytest.raises(ValueError):
         pattern(g).operator(A[:-1], g.spacing)
+
+
+def _central_correction(rng, g, count):
+    """Random symmetric corrections at ``count`` sorted random rows (faces and corners among them)."""
+    rows = np.sort(rng.choice(g.size, size=count, replace=False))
+    B = rng.normal(size=(count, g.dim, g.dim))
+    return rows, 0.5 * (B + np.swapaxes(B, -1, -2))
+
+
+@pytest.mark.parametrize("cells", CELLS)
+def test_central_correction_compiled_equals_numpy_reference(cells):
+    rng = np.random.default_rng(zlib.crc32(repr(("central", cells)).encode()))
+    g, fast, ref = _patterns(cells)
+    d = g.dim
+    A = _controls(rng, g.shape, d)
+    central = _central_correction(rng, g, max(1, g.size // 3))
+    for h in (0.25, rng.uniform(0.3, 2.0, d)):
+        drift = _drift(rng, g.shape, d, h)
+        K = fast.operator(A, h, drift, scheme="central", shift=1e-3, pin=0, central=central)
+        K0 = ref.assemble(operator_coefficients(A, h, drift, "central", central))
+        K0.data[ref.diagonal] += 1e-3
+        K0.data[ref.diagonal[0]] *= 2.0
+        _assert_same(K, K0)
+        _assert_same(fast.operator(A, h, drift, scheme="central", shift=1e-3, pin=0, central=central,
+                                   kernels="numpy"), K0)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_central_correction_is_c_on_the_central_hessian(dim):
+    """Independent of the assembly: the correction's part of the matrix applied to v is -sum C_kl Hbar_kl(v) at its
+    rows (the matrices' sign: L_A = -A : D^2_h, a positive diagonal), Hbar the central Hessian (the mean of the two
+    cross differences) of averaging.central_hessian."""
+    from mkgrid.averaging import central_hessian
+    from mkgrid.stencils import second_differences
+
+    rng = np.random.default_rng(20 + dim)
+    g = Grid((7, 6) if dim == 2 else (5, 4, 6), dim, ((0, 1), (0, 1.7), (0, 0.8))[:dim])
+    A = _controls(rng, g.shape, dim)
+    rows, C = _central_correction(rng, g, g.size // 4)
+    v = rng.normal(size=g.shape)
+    plain = pattern(g).operator(A, g.spacing)
+    with_c = pattern(g).operator(A, g.spacing, central=(rows, C))
+    H = central_hessian(*second_differences(v, g.spacing)).reshape(-1, dim, dim) - np.eye(dim)
+    expected = np.zeros(g.size)
+    expected[rows] = -np.einsum("rkl,rkl->r", C, H[rows])
+    got = with_c @ v.ravel() - plain @ v.ravel()
+    assert np.allclose(got, expected, rtol=0, atol=1e-11 * np.abs(expected).max())
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_stencil_rows_and_replaced_rows_are_the_full_stencil(dim):
+    """stencil_data's ``select`` gives the full assembly's rows; a StencilMatrix with those rows replacing another's
+    is applied by the hierarchy as the full matrix (CSR product)."""
+    from mkgrid import _assembly, _vcycle
+    from mkgrid.linalg import coarsening_levels
+
+    rng = np.random.default_rng(30 + dim)
+    g = Grid((8, 9) if dim == 2 else (6, 5, 7), dim)
+    A = _controls(rng, g.shape, dim, dominant=True)
+    drift = _drift(rng, g.shape, dim, g.spacing)
+    rows, C = _central_correction(rng, g, g.size // 5)
+    offs = offsets(dim)
+    full, _ = _assembly.stencil_data(g.cells, offs, A, g.spacing, drift, "central", 1e-3, None, rows, C,
+                                     central=True)
+    monotone, _ = _assembly.stencil_data(g.cells, offs, A, g.spacing, drift, "hybrid", 1e-3)
+    flags = np.zeros(g.size, dtype=np.uint8)
+    _, differ = _assembly.stencil_data(g.cells, offs, A, g.spacing, drift, "central", 1e-3, None, rows, C,
+                                       out=monotone.copy(), compare=True, central=True, flags=flags)
+    where = np.flatnonzero(flags)
+    assert differ == where.size > 0
+    m = _assembly.stencil_codes(dim, offs).size
+    assert np.array_equal(full.reshape(g.size, m)[flags == 0], monotone.reshape(g.size, m)[flags == 0])
+    picked, _ = _assembly.stencil_data(g.cells, offs, A, g.spacing, drift, "central", 1e-3, None, rows, C,
+                                       central=True, select=where)
+    assert np.array_equal(picked.reshape(where.size, m), full.reshape(g.size, m)[where])
+    codes = _assembly.stencil_codes(dim, offs)
+    M = _vcycle.StencilMatrix(monotone, codes, g.size)
+    K = _vcycle.StencilMatrix(monotone, codes, g.size, rows=where, row_values=picked)
+    hierarchy = _vcycle.StencilHierarchy(M, g.cells, coarsening_levels(g.cells, g.spacing))
+    K_csr = pattern(g).operator(A, g.spacing, drift, scheme="central", shift=1e-3, central=(rows, C))
+    b = rng.normal(size=g.size)
+    x, _, relres, info = hierarchy.bicgstab(K, b, rtol=1e-10)
+    assert info == 0 and np.linalg.norm(b - K_csr @ x) <= 1e-9 * np.linalg.norm(b)
+    with pytest.raises(ValueError, match="replaced rows"):
+        _vcycle.StencilHierarchy(K, g.cells, coarsening_levels(g.cells, g.spacing))
+    with pytest.raises(ValueError, match="values for"):
+        _vcycle.StencilMatrix(monotone, codes, g.size, rows=where, row_values=picked[:-1])

@@ -131,6 +131,49 @@ def test_newton_matrix_is_the_derivative_of_the_residual(average):
     assert err.max() < 5e-3
 
 
+@pytest.mark.parametrize("case", ["bump-2d", "bump-3d"])
+def test_newton_matrix_columns_are_the_derivative_at_screened_vertices(case):
+    """Column by column (a unit change of the potential at one vertex), where the control correction is largest.
+
+    The residual depends on the central Hessian through the density's mean, so the correction enters the exact
+    derivative on the central second differences (the mean of the two cross stencils), not on the stencils the
+    controls select: with the latter the columns were 2-10 % off here.  Central differences of the residual are
+    the reference; rows on a face (where the blend's delta0 depends on the neighbour's density, not linearised)
+    or at a kink of the control choice (``constrained``) are left out.
+    """
+    import mkgrid
+
+    if case == "bump-2d":
+        r = mkgrid.solve("1 + 20*exp(-((x-0.5)**2 + (y-0.45)**2)/0.004)", n=16)
+    else:
+        r = mkgrid.solve("1 + 20*exp(-((x-0.5)**2 + (y-0.45)**2 + (z-0.55)**2)/0.01)", n=12, dim=3)
+    g = r.grid
+    prob = Problem(g, r.density, average=True)
+    v = r.potential - 0.5 * np.sum(g.points**2, axis=-1)
+    st = prob.evaluate(v)
+    K = prob.newton_matrix(st).copy()
+    rows, C = prob._linearisation(st)[1]
+    off = np.abs(C[:, np.triu_indices(g.dim, 1)[0], np.triu_indices(g.dim, 1)[1]]).max(axis=-1)
+    interior = np.all([(i > 0) & (i < n) for i, n in zip(np.unravel_index(np.arange(g.size), g.shape), g.cells)],
+                      axis=0)
+    excluded = (~interior | st.field.constrained.reshape(-1)).reshape(g.shape)
+    # a column reaches the rows of its 3^d neighbourhood: only those clear of excluded rows are checked
+    near = np.pad(excluded, 1)
+    for k in range(g.dim):
+        near = near | np.roll(near, 1, axis=k) | np.roll(near, -1, axis=k)
+    clear = ~near[(slice(1, -1),) * g.dim].reshape(-1)
+    candidates = [j for j in rows[np.argsort(off)[::-1]] if clear[j]][:6]
+    assert len(candidates) >= 3
+    eps = 1e-7
+    for j in candidates:
+        dv = np.zeros(g.size)
+        dv[j] = 1.0
+        dv = dv.reshape(g.shape)
+        fd = ((prob.evaluate(v + eps * dv).value - prob.evaluate(v - eps * dv).value) / (2 * eps)).reshape(-1)
+        Kd = K @ dv.reshape(-1)
+        assert np.abs(Kd - fd).max() < 1e-5 * np.abs(fd).max(), j
+
+
 def _unbatched_mean(avg, vertices, HS, screened):
     """The Gauss mean one Gauss point (one density call) at a time: the loop the batched evaluation replaced."""
     from itertools import product

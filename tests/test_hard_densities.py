@@ -113,8 +113,10 @@ def test_gaussians_of_contrast_1e3_are_untangled_and_inside(expr, n):
 
 
 def test_continuation_rescues_newton():
-    """Newton alone fails on a contrast-1e4 peak (its linear solves break down); following the density succeeds."""
-    expr = "1+1e4*exp(-100*((x-.5)**2+(y-.5)**2))"
+    """Newton alone fails on a contrast-1e5 peak (from the identity it stagnates or its line search fails);
+    following the density succeeds.  (Since the Newton matrix's control correction is central, 2026-12-13, Newton
+    alone converges on the contrast-1e4 peak this test took before.)"""
+    expr = "1+1e5*exp(-100*((x-.5)**2+(y-.5)**2))"
     alone = mkgrid.solve(expr, n=32, continuation=False)
     assert not alone.converged and alone.status != "converged"
     assert alone.exit_code == mkgrid.EXIT_CODES[mkgrid.Status(alone.status)] > 0

@@ -113,7 +113,12 @@ def test_stencil_matrices_are_the_csr_matrices_converted(example):
         if csr is None:
             continue
         ref = _vcycle.StencilHierarchy(csr, grid.cells, seq).stencil(0)[0].reshape(-1)
-        assert np.array_equal(stencil.values, ref)
+        values = stencil.values
+        if stencil.rows is not None:  # K: M's values but at the rows where the two differ
+            assert stencil is Ks and stencil.values is Ms.values and 0 < stencil.rows.size < grid.size
+            values = values.copy()
+            values.reshape(grid.size, -1)[stencil.rows] = stencil.row_values.reshape(stencil.rows.size, -1)
+        assert np.array_equal(values, ref)
 
 
 def test_stencil_path_gives_the_csr_paths_grid(monkeypatch):

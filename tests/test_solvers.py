@@ -456,3 +456,54 @@ def test_small_grids_give_the_tight_answer(number, n):
     assert np.max(np.abs(fast.vertices - ref.vertices)) < 1e-3 * fast.estimate.error
     assert abs(fast.estimate.error - ref.estimate.error) < 1e-3 * ref.estimate.error
     assert fast.linear_solver == ("direct" if n <= 32 else "multigrid")  # up to 33^2 vertices: the band LU
+
+
+def test_chord_is_expected_only_where_quadratic_convergence_predicts_the_last_step():
+    """r (r / r_previous) <= CHORD_PREDICTED tol, after a full Newton step of length 1, never twice in a row."""
+    from mkgrid.solvers.newton import CHORD_PREDICTED, _chord_expected
+    from mkgrid.solvers.result import IterationRecord
+
+    def history(*pairs):
+        return [IterationRecord(i, r, r, step_length=length, chord=chord) for i, (r, length, chord) in enumerate(pairs)]
+
+    tol = 1e-5
+    assert not _chord_expected(history((1.3e-5, float("nan"), False)), tol)  # no step taken on this level yet
+    # Example 6 at 80^3: 2.8e-3 -> 1.3e-5 predicts 6e-8
+    assert _chord_expected(history((2.8e-3, 1.0, False), (1.3e-5, float("nan"), False)), tol)
+    # the bound itself: predicted exactly CHORD_PREDICTED tol
+    r = 2e-5
+    assert _chord_expected(history((r * r / (CHORD_PREDICTED * tol), 1.0, False), (r, float("nan"), False)), tol)
+    assert not _chord_expected(history((0.99 * r * r / (CHORD_PREDICTED * tol), 1.0, False), (r, float("nan"), False)),
+                               tol)
+    # linear convergence (a contraction of 0.6) predicts no last step
+    assert not _chord_expected(history((2e-5, 1.0, False), (1.2e-5, float("nan"), False)), tol)
+    # after a damped step, or after a chord step, a Newton step
+    assert not _chord_expected(history((2.8e-3, 0.5, False), (1.3e-5, float("nan"), False)), tol)
+    assert not _chord_expected(history((2.8e-3, 1.0, True), (1.3e-5, float("nan"), False)), tol)
+
+
+@pytest.mark.parametrize("number, n, solver", [(1, 16, "direct"), (3, 32, "direct"), (5, 20, "multigrid"),
+                                               (3, 40, "multigrid")])
+def test_chord_steps_end_at_the_tight_answer(number, n, solver):
+    """Where the last step of a level reuses the step before's matrix (its LU factors, or its V-cycle and Krylov
+    operator), the solve still stops at tol with the vertices of a solve to 1e-10 (three digits of the estimate)."""
+    fast = mkgrid.solve(number, n=n, linear_solver=solver)
+    chords = [rec for rec in fast.history if rec.chord]
+    assert chords, [(rec.residual_max, rec.step_length) for rec in fast.history]
+    assert fast.converged and fast.history[-1].residual_max <= fast.options.tol
+    ref = mkgrid.solve(number, n=n, tol=1e-10)
+    assert np.max(np.abs(fast.vertices - ref.vertices)) < 1e-3 * fast.estimate.error
+
+
+def test_a_chord_step_that_falls_short_is_followed_by_a_newton_step(monkeypatch):
+    """With the rule made permissive a chord step is taken as soon as there is a last matrix, and one Newton step
+    follows each: the solve converges to the same grid."""
+    from mkgrid.solvers import newton
+
+    ref = mkgrid.solve(3, n=40, tol=1e-8)
+    monkeypatch.setattr(newton, "CHORD_PREDICTED", 1e12)
+    r = mkgrid.solve(3, n=40, tol=1e-8)
+    flags = [rec.chord for rec in r.history[:-1]]
+    assert flags[0] is False and all(flags[1::2]) and not any(flags[2::2])  # Newton, chord, Newton, chord, ...
+    assert r.converged and r.history[-1].residual_max <= 1e-8
+    assert np.max(np.abs(r.vertices - ref.vertices)) < 1e-3 * ref.estimate.error

@@ -282,7 +282,21 @@ def _drift(ck, plus, minus, centre, mode, two_h, h):
 
 
 @njit(cache=True, inline="always")
-def _put2(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_h, hs):
+def _central_axis(t, centre, plus, minus):
+    """A central correction's diagonal entry ``t = C_kk / h_k^2`` on axis k (stencils._add_central's order)."""
+    return centre + 2.0 * t, plus - t, minus - t
+
+
+@njit(cache=True, inline="always")
+def _central_pair(c, inv, corner_plus, corner_minus):
+    """A central correction's pair entry ``c = C_kl``: 2 c times the mean of the two cross differences, on the
+    corners along e_k + e_l (``corner_plus``) and e_k - e_l (``corner_minus``) only."""
+    q = 0.5 * c * inv
+    return corner_plus + -q, corner_minus + q
+
+
+@njit(cache=True, inline="always")
+def _put2(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_h, hs, X, xrow):
     ap, am, mag = _pair(C[crow, 0, 1], inv_pair[0])
     absum0 = 0.0 + mag
     absum1 = 0.0 + mag
@@ -296,19 +310,24 @@ def _put2(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_
     if has_drift:
         p0, m0, centre = _drift(D[row, 0], p0, m0, centre, mode, two_h[0], hs[0])
         p1, m1, centre = _drift(D[row, 1], p1, m1, centre, mode, two_h[1], hs[1])
+    cp, cm = -ap, -am
+    if xrow >= 0:
+        centre, p0, m0 = _central_axis(X[xrow, 0, 0] / hk2[0], centre, p0, m0)
+        centre, p1, m1 = _central_axis(X[xrow, 1, 1] / hk2[1], centre, p1, m1)
+        cp, cm = _central_pair(X[xrow, 0, 1], inv_pair[0], cp, cm)
     out[base + rank[0]] = centre
     out[base + rank[1]] = p0
     out[base + rank[2]] = m0
     out[base + rank[3]] = p1
     out[base + rank[4]] = m1
-    out[base + rank[5]] = -ap
-    out[base + rank[6]] = -ap
-    out[base + rank[7]] = -am
-    out[base + rank[8]] = -am
+    out[base + rank[5]] = cp
+    out[base + rank[6]] = cp
+    out[base + rank[7]] = cm
+    out[base + rank[8]] = cm
 
 
 @njit(cache=True, inline="always")
-def _put3(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_h, hs):
+def _put3(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_h, hs, X, xrow):
     ap01, am01, mag01 = _pair(C[crow, 0, 1], inv_pair[0])
     ap02, am02, mag02 = _pair(C[crow, 0, 2], inv_pair[1])
     ap12, am12, mag12 = _pair(C[crow, 1, 2], inv_pair[2])
@@ -330,6 +349,14 @@ def _put3(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_
         p0, m0, centre = _drift(D[row, 0], p0, m0, centre, mode, two_h[0], hs[0])
         p1, m1, centre = _drift(D[row, 1], p1, m1, centre, mode, two_h[1], hs[1])
         p2, m2, centre = _drift(D[row, 2], p2, m2, centre, mode, two_h[2], hs[2])
+    cp01, cm01, cp02, cm02, cp12, cm12 = -ap01, -am01, -ap02, -am02, -ap12, -am12
+    if xrow >= 0:
+        centre, p0, m0 = _central_axis(X[xrow, 0, 0] / hk2[0], centre, p0, m0)
+        centre, p1, m1 = _central_axis(X[xrow, 1, 1] / hk2[1], centre, p1, m1)
+        centre, p2, m2 = _central_axis(X[xrow, 2, 2] / hk2[2], centre, p2, m2)
+        cp01, cm01 = _central_pair(X[xrow, 0, 1], inv_pair[0], cp01, cm01)
+        cp02, cm02 = _central_pair(X[xrow, 0, 2], inv_pair[1], cp02, cm02)
+        cp12, cm12 = _central_pair(X[xrow, 1, 2], inv_pair[2], cp12, cm12)
     out[base + rank[0]] = centre
     out[base + rank[1]] = p0
     out[base + rank[2]] = m0
@@ -337,33 +364,33 @@ def _put3(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_
     out[base + rank[4]] = m1
     out[base + rank[5]] = p2
     out[base + rank[6]] = m2
-    out[base + rank[7]] = -ap01
-    out[base + rank[8]] = -ap01
-    out[base + rank[9]] = -am01
-    out[base + rank[10]] = -am01
-    out[base + rank[11]] = -ap02
-    out[base + rank[12]] = -ap02
-    out[base + rank[13]] = -am02
-    out[base + rank[14]] = -am02
-    out[base + rank[15]] = -ap12
-    out[base + rank[16]] = -ap12
-    out[base + rank[17]] = -am12
-    out[base + rank[18]] = -am12
+    out[base + rank[7]] = cp01
+    out[base + rank[8]] = cp01
+    out[base + rank[9]] = cm01
+    out[base + rank[10]] = cm01
+    out[base + rank[11]] = cp02
+    out[base + rank[12]] = cp02
+    out[base + rank[13]] = cm02
+    out[base + rank[14]] = cm02
+    out[base + rank[15]] = cp12
+    out[base + rank[16]] = cp12
+    out[base + rank[17]] = cm12
+    out[base + rank[18]] = cm12
 
 
 @njit(cache=True, inline="always")
-def _put(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_h, hs):
-    """Offset j's coefficient at vertex ``row`` (controls ``C[crow]``, drift ``D[row]``) into
-    ``out[base + rank[j]]``."""
+def _put(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_h, hs, X, xrow):
+    """Offset j's coefficient at vertex ``row`` (controls ``C[crow]``, drift ``D[row]``, the central correction
+    ``X[xrow]`` where ``xrow >= 0``) into ``out[base + rank[j]]``."""
     if C.shape[1] == 2:
-        _put2(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_h, hs)
+        _put2(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_h, hs, X, xrow)
     else:
-        _put3(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_h, hs)
+        _put3(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_h, hs, X, xrow)
 
 
 @njit(cache=True, parallel=True)
 def _fill_data(cells, slot, first, weights, indptr, diagonal, controls, drift, has_drift, mode, inv_pair, hk2,
-               two_h, hs, shift, pin, data):
+               two_h, hs, shift, pin, rows, central, data):
     n_off = slot.shape[1]
     m = cells[cells.shape[0] - 1] + 1
     last = weights[cells.shape[0] - 1]
@@ -373,16 +400,24 @@ def _fill_data(cells, slot, first, weights, indptr, diagonal, controls, drift, h
         coef = np.empty(n_off)
         iota = np.arange(n_off)
         outer = _line_state(line, cells, weights)
+        r = np.searchsorted(rows, line * m)
         for i in range(m):
             row = line * m + i
             state = _row_state(outer, i, m, last)
             ptr = np.int64(indptr[row])
+            # the central correction of the row, where ``rows`` (sorted) has it
+            xrow = -1
+            if r < rows.shape[0] and rows[r] == row:
+                xrow = r
+                r += 1
             if state == 0:
-                _put(data, ptr, inside, controls, row, drift, row, has_drift, mode, inv_pair, hk2, two_h, hs)
+                _put(data, ptr, inside, controls, row, drift, row, has_drift, mode, inv_pair, hk2, two_h, hs,
+                     central, xrow)
             else:
                 # on a face: each offset into its merged column in offset order, the first by assignment (the
                 # order of StencilPattern.assemble: the gather, then np.add.at)
-                _put(coef, 0, iota, controls, row, drift, row, has_drift, mode, inv_pair, hk2, two_h, hs)
+                _put(coef, 0, iota, controls, row, drift, row, has_drift, mode, inv_pair, hk2, two_h, hs, central,
+                     xrow)
                 for j in range(n_off):
                     if first[state, j]:
                         data[ptr + slot[state, j]] = coef[j]
@@ -399,7 +434,7 @@ _SCHEMES = ("upwind", "hybrid", "central")
 
 
 def operator_data(cells, offs, indptr, diagonal, controls, hs, drift=None, scheme="upwind", shift=0.0, pin=None,
-                  out=None):
+                  out=None, central=None):
     """CSR values of :math:`L_A` (+ drift) + ``shift`` on the diagonal, the diagonal of row ``pin`` doubled.
 
     ``controls`` is ``(n, d, d)``, ``drift`` ``(n, d)`` or ``None``, ``hs`` the
@@ -407,7 +442,9 @@ def operator_data(cells, offs, indptr, diagonal, controls, hs, drift=None, schem
     :func:`structure`.  ``scheme`` is read only with a drift (as
     :func:`~mkgrid.stencils.operator_coefficients` does).  ``out``: a float
     array of ``indptr[-1]`` values to write them into (every entry is written),
-    else a new one.
+    else a new one.  ``central``: ``(rows, C)``, a correction applied with the
+    central second differences at the sorted flat ``rows``
+    (:func:`~mkgrid.stencils.operator_coefficients`), or ``None``.
     """
     cells, n, (_, _, slot, first, _, _, weights) = _layout(cells, offs)
     d = cells.size
@@ -434,10 +471,21 @@ def operator_data(cells, offs, indptr, diagonal, controls, hs, drift=None, schem
         raise ValueError(f"pin must be a row index in [0, {n}), got {pin}")
     if out is not None and (out.shape != (int(indptr[-1]),) or out.dtype != np.float64 or not out.flags.c_contiguous):
         raise ValueError(f"out must be a contiguous float array of {int(indptr[-1])} values")
+    rows, central = _central_rows(central, d)
     data = np.empty(int(indptr[-1])) if out is None else out
     _fill_data(cells, slot, first, weights, indptr, diagonal, controls, drift, drift.shape[0] == n,
-               _SCHEMES.index(scheme) if drift.shape[0] == n else 0, inv_pair, hk2, two_h, hs, float(shift), pin, data)
+               _SCHEMES.index(scheme) if drift.shape[0] == n else 0, inv_pair, hk2, two_h, hs, float(shift), pin,
+               rows, central, data)
     return data
+
+
+def _central_rows(central, d: int):
+    """``(rows, C)`` of a central correction as the kernels take them (int64 rows, ``(m, d, d)`` floats; empty
+    for ``None``)."""
+    if central is None:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, d, d))
+    rows = np.ascontiguousarray(central[0], dtype=np.int64)
+    return rows, np.ascontiguousarray(central[1], dtype=np.float64).reshape(rows.size, d, d)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -479,9 +527,46 @@ def _stencil_tables(d, offs_bytes, offs_shape):
     return codes, cpos, first, centre
 
 
+@njit(cache=True, inline="always")
+def _stencil_row(row, outer, i, mlen, last, r, cpos, first, m, centre, controls, rows, row_controls, central,
+                 drift, has_drift, mode, inv_pair, hk2, two_h, hs, shift, pin, coef, iota, vals):
+    """Row ``row``'s values into ``vals`` (``m``); returns the position in ``rows`` after it (``r`` the first
+    position not before it)."""
+    n_off = cpos.shape[1]
+    state = _row_state(outer, i, mlen, last)
+    # the controls of the row: its own, or the ones given for the rows ``rows`` (sorted), or its own with those
+    # added as the central correction
+    if r < rows.shape[0] and rows[r] == row:
+        if central:
+            _put(coef, 0, iota, controls, row, drift, row, has_drift, mode, inv_pair, hk2, two_h, hs, row_controls,
+                 r)
+        else:
+            _put(coef, 0, iota, row_controls, r, drift, row, has_drift, mode, inv_pair, hk2, two_h, hs,
+                 row_controls, -1)
+        r += 1
+    else:
+        _put(coef, 0, iota, controls, row, drift, row, has_drift, mode, inv_pair, hk2, two_h, hs, row_controls, -1)
+    if state == 0:
+        for j in range(n_off):
+            vals[cpos[0, j]] = coef[j]
+    else:  # folded into merged columns in offset order, as operator_data does; the others are zero
+        for a in range(m):
+            vals[a] = 0.0
+        for j in range(n_off):
+            if first[state, j]:
+                vals[cpos[state, j]] = coef[j]
+            else:
+                vals[cpos[state, j]] += coef[j]
+    if shift != 0.0:
+        vals[centre] += shift
+    if row == pin:
+        vals[centre] *= 2.0
+    return r
+
+
 @njit(cache=True, parallel=True)
-def _fill_stencil(cells, cpos, first, weights, m, centre, controls, rows, row_controls, drift, has_drift, mode,
-                  inv_pair, hk2, two_h, hs, shift, pin, out, compare):
+def _fill_stencil(cells, cpos, first, weights, m, centre, controls, rows, row_controls, central, drift, has_drift,
+                  mode, inv_pair, hk2, two_h, hs, shift, pin, out, compare, flags):
     n_off = cpos.shape[1]
     mlen = cells[cells.shape[0] - 1] + 1
     last = weights[cells.shape[0] - 1]
@@ -497,33 +582,15 @@ def _fill_stencil(cells, cpos, first, weights, m, centre, controls, rows, row_co
         count = 0
         for i in range(mlen):
             row = line * mlen + i
-            state = _row_state(outer, i, mlen, last)
-            # the controls of the row: its own, or the ones given for the rows ``rows`` (sorted)
-            if r < rows.shape[0] and rows[r] == row:
-                _put(coef, 0, iota, row_controls, r, drift, row, has_drift, mode, inv_pair, hk2, two_h, hs)
-                r += 1
-            else:
-                _put(coef, 0, iota, controls, row, drift, row, has_drift, mode, inv_pair, hk2, two_h, hs)
-            if state == 0:
-                for j in range(n_off):
-                    vals[cpos[0, j]] = coef[j]
-            else:  # folded into merged columns in offset order, as operator_data does; the others are zero
-                for a in range(m):
-                    vals[a] = 0.0
-                for j in range(n_off):
-                    if first[state, j]:
-                        vals[cpos[state, j]] = coef[j]
-                    else:
-                        vals[cpos[state, j]] += coef[j]
-            if shift != 0.0:
-                vals[centre] += shift
-            if row == pin:
-                vals[centre] *= 2.0
+            r = _stencil_row(row, outer, i, mlen, last, r, cpos, first, m, centre, controls, rows, row_controls,
+                             central, drift, has_drift, mode, inv_pair, hk2, two_h, hs, shift, pin, coef, iota, vals)
             base = row * m
             if compare:
                 for a in range(m):
                     if out[base + a] != vals[a]:
                         count += 1
+                        if flags.size:
+                            flags[row] = 1
                         break
             else:
                 for a in range(m):
@@ -532,14 +599,40 @@ def _fill_stencil(cells, cpos, first, weights, m, centre, controls, rows, row_co
     return differ.sum()
 
 
+@njit(cache=True, parallel=True)
+def _fill_stencil_rows(cells, cpos, first, weights, m, centre, controls, rows, row_controls, central, drift,
+                       has_drift, mode, inv_pair, hk2, two_h, hs, shift, pin, select, out):
+    """:func:`_fill_stencil`'s values of the rows ``select`` (sorted) only, row ``select[s]`` at ``out[s m:]``."""
+    n_off = cpos.shape[1]
+    mlen = cells[cells.shape[0] - 1] + 1
+    last = weights[cells.shape[0] - 1]
+    for s in prange(select.size):
+        coef = np.empty(n_off)
+        vals = np.empty(m)
+        iota = np.arange(n_off)
+        row = select[s]
+        line = row // mlen
+        outer = _line_state(line, cells, weights)
+        r = np.searchsorted(rows, row)
+        _stencil_row(row, outer, row - line * mlen, mlen, last, r, cpos, first, m, centre, controls, rows,
+                     row_controls, central, drift, has_drift, mode, inv_pair, hk2, two_h, hs, shift, pin, coef, iota,
+                     vals)
+        for a in range(m):
+            out[s * m + a] = vals[a]
+
+
 def stencil_data(cells, offs, controls, hs, drift=None, scheme="upwind", shift=0.0, pin=None, rows=None,
-                 row_controls=None, out=None, compare=False):
+                 row_controls=None, out=None, compare=False, central=False, flags=None, select=None):
     """The values of :func:`operator_data`'s matrix in the stencil format: ``(n * m,)``, row ``i``'s coefficient
     of code ``stencil_codes(d, offs)[a]`` at ``i m + a`` (zero where the row has no such neighbour).
 
     Equal to ``StencilHierarchy``'s conversion of :func:`operator_data`'s CSR matrix (up to the sign of zero
     entries).  ``rows`` (sorted flat indices) and ``row_controls`` (``(len(rows), d, d)``) replace the controls of
-    those rows (a correction at a few rows without a copy of all the controls).  ``out`` receives the values
+    those rows (a correction at a few rows without a copy of all the controls); with ``central`` they are added
+    to them as :func:`operator_data`'s central correction instead.  With ``compare``, ``flags`` (uint8, one per
+    row, zeros) gets a one at each row that differs.  ``select`` (sorted flat rows): the values of those rows only,
+    ``(len(select) * m,)``, returned with ``differ`` 0 (``out`` and ``compare`` not read).  ``out`` receives the
+    values
     (default a new array); with ``compare`` nothing is written and the rows whose values differ from ``out``'s are
     counted.
 
@@ -572,15 +665,26 @@ def stencil_data(cells, offs, controls, hs, drift=None, scheme="upwind", shift=0
     two_h = np.array([2 * hs[k] for k in range(d)], dtype=np.float64)
     hs = np.array([hs[k] for k in range(d)], dtype=np.float64)
     pin = -1 if pin is None else int(pin)
+    has_drift, mode = drift.shape[0] == n, _SCHEMES.index(scheme) if drift.shape[0] == n else 0
+    if select is not None:
+        select = np.ascontiguousarray(select, dtype=np.int64)
+        values = np.empty(select.size * m)
+        _fill_stencil_rows(cells_a, cpos, first, weights, m, centre, controls, rows, row_controls, bool(central), drift,
+                           has_drift, mode, inv_pair, hk2, two_h, hs, float(shift), pin, select, values)
+        return values, 0
     if out is None:
         if compare:
             raise ValueError("compare needs the values to compare with (out)")
         out = np.empty(n * m)
     if out.shape != (n * m,) or out.dtype != np.float64:
         raise ValueError(f"out must be a float64 array of {n * m} values")
-    differ = _fill_stencil(cells_a, cpos, first, weights, m, centre, controls, rows, row_controls, drift,
-                           drift.shape[0] == n, _SCHEMES.index(scheme) if drift.shape[0] == n else 0, inv_pair, hk2,
-                           two_h, hs, float(shift), pin, out, bool(compare))
+    if flags is None:
+        flags = np.zeros(0, dtype=np.uint8)
+    elif flags.shape != (n,) or flags.dtype != np.uint8:
+        raise ValueError(f"flags must be a uint8 array of {n} values")
+    differ = _fill_stencil(cells_a, cpos, first, weights, m, centre, controls, rows, row_controls, bool(central),
+                           drift, has_drift, mode, inv_pair, hk2, two_h, hs, float(shift), pin, out, bool(compare),
+                           flags)
     return out, int(differ)
 
 
@@ -596,6 +700,10 @@ def warm_up() -> None:
         n = indptr.size - 1
         A = np.broadcast_to(np.eye(d), (n, d, d))
         for drift in (None, np.zeros((n, d))):
-            operator_data(cells, offsets(d), indptr, diagonal, A, np.ones(d), drift, "hybrid", 1.0, 0)
+            operator_data(cells, offsets(d), indptr, diagonal, A, np.ones(d), drift, "hybrid", 1.0, 0,
+                          central=(np.arange(1), A[:1]))
             out, _ = stencil_data(cells, offsets(d), A, np.ones(d), drift, "hybrid", 1.0, 0, np.arange(1), A[:1])
-            stencil_data(cells, offsets(d), A, np.ones(d), drift, "central", 1.0, 0, out=out, compare=True)
+            stencil_data(cells, offsets(d), A, np.ones(d), drift, "central", 1.0, 0, np.arange(1), A[:1], out=out,
+                         compare=True, central=True, flags=np.zeros(n, dtype=np.uint8))
+            stencil_data(cells, offsets(d), A, np.ones(d), drift, "central", 1.0, 0, np.arange(1), A[:1],
+                         central=True, select=np.arange(2))

@@ -1169,6 +1169,17 @@ def _apply(op, x, pad, y, lo, hi):
             y[i] = s
     else:
         stencil_residual_rows(vals, off, m, var, n1, n2, x, y, y, pad, lo, hi, False)
+        if mode == 2:
+            # the rows of another matrix: ``indices`` (sorted), their values ``data`` in the same layout
+            r = np.searchsorted(indices, lo)
+            while r < indices.size and indices[r] < hi:
+                i = indices[r]
+                s = 0.0
+                q = r * m
+                for k in range(m):
+                    s += data[q + k] * x[pad + i + off[k]]
+                y[i] = s
+                r += 1
 
 
 @njit(cache=True, inline="always")
@@ -1492,15 +1503,25 @@ class StencilMatrix:
 
     ``buffer``, where given, is an array of a hierarchy's size whose start ``values`` is: a hierarchy built from
     the matrix then takes the buffer over (the matrix becomes its finest level; no copy).
+
+    ``rows`` (sorted, int64) and ``row_values`` (``len(rows) * m``, the same layout) replace those rows of
+    ``values``: a matrix that differs from another in a few rows and shares its values for the rest (the exact
+    Newton matrix beside the monotone one, :meth:`mkgrid.solvers.problem.Problem.newton_stencils`).  It is applied
+    (:meth:`StencilHierarchy.operator`), never made a hierarchy.
     """
 
-    def __init__(self, values: np.ndarray, codes, n: int, buffer: np.ndarray | None = None):
+    def __init__(self, values: np.ndarray, codes, n: int, buffer: np.ndarray | None = None, rows=None,
+                 row_values=None):
         self.values = values
         self.codes = np.asarray(codes, dtype=np.int64)
         self.n = int(n)
         self.buffer = buffer
         if values.shape != (self.n * self.codes.size,):
             raise ValueError(f"{values.shape} values for {self.n} rows of {self.codes.size} codes")
+        self.rows = None if rows is None else np.ascontiguousarray(rows, dtype=np.int64)
+        self.row_values = None if rows is None else np.ascontiguousarray(row_values, dtype=np.float64)
+        if rows is not None and self.row_values.shape != (self.rows.size * self.codes.size,):
+            raise ValueError(f"{self.row_values.shape} values for {self.rows.size} rows of {self.codes.size} codes")
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -1564,6 +1585,8 @@ class StencilHierarchy:
         if isinstance(A, StencilMatrix):
             if A.n != n:
                 raise ValueError(f"a stencil of {A.n} rows on a grid of {n} vertices")
+            if A.rows is not None:
+                raise ValueError("a stencil matrix with replaced rows is applied, not made a hierarchy")
             codes = np.asarray(A.codes, dtype=np.int64)
         else:
             A = _as_csr(A)
@@ -1730,6 +1753,8 @@ class StencilHierarchy:
             if A.n != n or not np.array_equal(A.codes, self._codes[0]):
                 raise ValueError("a stencil matrix of another grid or stencil than the hierarchy's")
             empty = np.empty(0, dtype=np.int64)
+            if A.rows is not None:
+                return (2, empty, A.rows, A.row_values, A.values, self._offs[0], m, var, shape[1], shape[2])
             return (1, empty, empty, np.empty(0), A.values, self._offs[0], m, var, shape[1], shape[2])
         A = _as_csr(A)
         indptr, indices = np.ascontiguousarray(A.indptr), np.ascontiguousarray(A.indices)

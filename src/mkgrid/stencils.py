@@ -194,7 +194,7 @@ def gradient(v: np.ndarray, h) -> np.ndarray:
 
 
 def operator_coefficients(controls: np.ndarray, h, drift: np.ndarray | None = None,
-                          scheme: str = "upwind") -> np.ndarray:
+                          scheme: str = "upwind", central=None) -> np.ndarray:
     r"""Coefficients of :math:`L_A` (and an optional upwind drift) per stencil offset.
 
     Parameters
@@ -216,6 +216,12 @@ def operator_coefficients(controls: np.ndarray, h, drift: np.ndarray | None = No
         uses them everywhere: the exact Jacobian, no longer an M-matrix where
         the drift is strong (the Newton step's operator, preconditioned by the
         hybrid one).
+    central : tuple ``(rows, C)``, optional
+        Flat vertex indices (sorted) and symmetric matrices ``(len(rows), d, d)`` added there as
+        :math:`C : \bar D^2_h`, with :math:`\bar D^2_h` the central second differences (each cross difference
+        the mean of the two selected ones, :func:`~mkgrid.averaging.central_hessian`), whatever the signs of
+        :math:`C`: the derivative of a residual through :math:`\bar H` (the Newton matrix's control
+        correction, :meth:`~mkgrid.solvers.problem.Problem.newton_matrices`).  Added after the drift.
 
     Returns
     -------
@@ -261,15 +267,38 @@ def operator_coefficients(controls: np.ndarray, h, drift: np.ndarray | None = No
             plus, minus = storage[_axis_slot(k, +1)], storage[_axis_slot(k, -1)]
             half = np.abs(c) / (2 * hs[k])
             if scheme == "hybrid":
-                central = (plus + half <= 0) & (minus + half <= 0)
+                centred = (plus + half <= 0) & (minus + half <= 0)
             elif scheme == "central":
-                central = np.ones(c.shape, dtype=bool)
+                centred = np.ones(c.shape, dtype=bool)
             else:
-                central = np.zeros(c.shape, dtype=bool)
-            storage[0] += np.where(central, 0.0, 2 * half)
-            plus += np.where(central, c / (2 * hs[k]), np.minimum(c, 0.0) / hs[k])
-            minus += np.where(central, -c / (2 * hs[k]), -np.maximum(c, 0.0) / hs[k])
+                centred = np.zeros(c.shape, dtype=bool)
+            storage[0] += np.where(centred, 0.0, 2 * half)
+            plus += np.where(centred, c / (2 * hs[k]), np.minimum(c, 0.0) / hs[k])
+            minus += np.where(centred, -c / (2 * hs[k]), -np.maximum(c, 0.0) / hs[k])
+    if central is not None and len(central[0]):
+        _add_central(storage.reshape(storage.shape[0], -1), central, hs)
     return coef
+
+
+def _add_central(storage: np.ndarray, central, hs) -> None:
+    r"""Add ``central = (rows, C)`` to the offset-major coefficients ``storage`` ``(n_offsets, n)`` as
+    :math:`C : \bar D^2_h` (:func:`operator_coefficients`), in the order of the compiled assembly
+    (:func:`mkgrid._assembly.operator_data`): the diagonal entries axis by axis, then the pairs."""
+    rows, C = central
+    d = C.shape[-1]
+    for k in range(d):
+        t = C[:, k, k] / hs[k] ** 2
+        storage[0, rows] += 2.0 * t
+        storage[_axis_slot(k, +1), rows] -= t
+        storage[_axis_slot(k, -1), rows] -= t
+    p = 0
+    for k in range(d):
+        for l in range(k + 1, d):
+            # 2 C_kl times the mean of the two cross differences: the four corners, nothing on the axes
+            q = 0.5 * C[:, k, l] * (1.0 / (hs[k] * hs[l]))
+            for which, sign in ((0, -1.0), (1, -1.0), (2, 1.0), (3, 1.0)):
+                storage[_pair_slot(d, p, which), rows] += sign * q
+            p += 1
 
 
 def apply_operator(controls: np.ndarray, v: np.ndarray, h, drift: np.ndarray | None = None,
@@ -366,7 +395,7 @@ class StencilPattern:
 
     def operator(self, controls: np.ndarray, h, drift: np.ndarray | None = None, scheme: str = "upwind",
                  shift: float = 0.0, pin: int | None = None, kernels: str = "auto",
-                 out: sp.csr_matrix | None = None) -> sp.csr_matrix:
+                 out: sp.csr_matrix | None = None, central=None) -> sp.csr_matrix:
         r"""Assembled :math:`L_A` (+ the drift term) + ``shift`` I, the diagonal of row ``pin`` doubled.
 
         Parameters as :func:`operator_coefficients` (``controls`` shaped
@@ -379,13 +408,13 @@ class StencilPattern:
         ``indices`` with the pattern (read-only; no copy).  ``out``: a matrix
         this method returned on the compiled path, whose values are overwritten
         and which is returned (no allocation, no SciPy construction); ignored by
-        the NumPy path.
+        the NumPy path.  ``central``: ``(rows, C)`` of :func:`operator_coefficients`, or ``None``.
         """
         if kernels not in ("auto", "numpy", "numba"):
             raise ValueError(f"kernels must be 'auto', 'numpy' or 'numba', got {kernels!r}")
         n, d = self.grid.size, self.grid.dim
         if kernels == "numpy" or (kernels == "auto" and not available("numba")):
-            K = self.assemble(operator_coefficients(controls, h, drift, scheme))
+            K = self.assemble(operator_coefficients(controls, h, drift, scheme, central))
             if shift:
                 K.data[self.diagonal] += shift
             if pin is not None:
@@ -397,7 +426,7 @@ class StencilPattern:
         data = operator_data(self.grid.cells, offsets(d), self.indptr, self.diagonal,
                              controls.reshape(n, d, d), as_spacing(h, d),
                              None if drift is None else drift.reshape(n, d), scheme, shift, pin,
-                             out=None if out is None else out.data)
+                             out=None if out is None else out.data, central=central)
         return self.csr(data) if out is None else out
 
     def csr(self, data: np.ndarray) -> sp.csr_matrix:

@@ -98,6 +98,8 @@ class Level:
         self.problem = Problem(self.block.sub, density, timer, average=opts.average_density)
         self.solver = KrylovMultigrid(self.dm, self.problem.pattern)
         self.timer = timer
+        #: whether the last step's solve took the monotone matrix (``None``: no step yet), for :meth:`chord`
+        self._last_monotone = None
 
     # -- reductions ------------------------------------------------------------
 
@@ -155,9 +157,27 @@ class Level:
     def finite(self, x) -> bool:
         return self.max_abs(x) < float("inf")
 
+    def chord(self, st: LocalState, opts, rhs: np.ndarray, rtol: float):
+        """A chord step (:func:`mkgrid.solvers.newton._chord_step`): the last step's matrices, still set in the
+        solver, on the new right-hand side; ``None`` before the first step or where the solve fails (on every rank:
+        PETSc's convergence test is collective)."""
+        if self._last_monotone is None:
+            return None
+        t = time.perf_counter()
+        try:
+            y = self.solver.solve(rhs, rtol, monotone=self._last_monotone)
+        except LinearSolverError as e:
+            log.info("cells %s: the chord step failed (%s); a Newton step instead", self.grid.cells, e)
+            return None
+        finally:
+            self.problem.timer.solve += time.perf_counter() - t
+        mean = self.mean(y)
+        return y - mean, -NULL_SPACE_SHIFT * mean
+
     def step(self, st: LocalState, opts, rhs: np.ndarray, rtol: float):
         """The null-space step of the multigrid path of :func:`mkgrid.solvers.newton._null_space_step`, distributed."""
         problem = self.problem
+        self._last_monotone = None
         if opts.linearize_density:
             K, M = problem.newton_matrices(st.state, shift=NULL_SPACE_SHIFT)
         else:
@@ -170,13 +190,16 @@ class Level:
         problem.timer.assembly += time.perf_counter() - t
         t = time.perf_counter()
         setup0 = self.solver.stats.setup_time
+        monotone = False
         try:
             y = self.solver.solve(rhs, rtol)
         except LinearSolverError as e:
             if not separate:
                 raise
             log.info("cells %s: the exact Newton matrix failed (%s); the monotone one instead", self.grid.cells, e)
+            monotone = True
             y = self.solver.solve(rhs, rtol, monotone=True)
+        self._last_monotone = monotone
         setup = self.solver.stats.setup_time - setup0
         problem.timer.setup += setup
         problem.timer.solve += time.perf_counter() - t - setup

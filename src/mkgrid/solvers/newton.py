@@ -30,6 +30,9 @@ NONMONOTONE_STEPS = 5
 NONMONOTONE_GROWTH = 1.5
 #: without a line search, a residual this many times the initial one counts as divergence
 DIVERGENCE_GROWTH = 1e6
+#: a chord step (the last step's matrix and its factors or V-cycle, nothing assembled) is taken where the residual
+#: it is predicted to leave, ``r * (r / r_previous)``, is at most this fraction of tol (:func:`_chord_expected`)
+CHORD_PREDICTED = 0.5
 
 
 def policy_iteration(problem: Problem, opts: NewtonOptions, v0: np.ndarray, solver) -> Outcome:
@@ -83,6 +86,10 @@ class SerialLevel:
         dv, dk, self._carry = _null_space_step(self.problem, st, opts, self.solver, rhs, rtol, self._carry)
         return dv, dk
 
+    def chord(self, st: State, opts, rhs: np.ndarray, rtol: float):
+        """``(dv, dk)`` of :func:`_chord_step` with the last step's solve, or ``None`` where it kept none."""
+        return _chord_step(self.problem, self.solver, rhs, rtol, self._carry)
+
 
 def iterate(level, opts: NewtonOptions, v0: np.ndarray) -> Outcome:
     """The loop of :func:`policy_iteration` on ``level`` (:class:`SerialLevel`, or the distributed level): its
@@ -118,7 +125,10 @@ def iterate(level, opts: NewtonOptions, v0: np.ndarray) -> Outcome:
             return outcome(Status.DIVERGED, f"the residual grew to {rec.residual:.2e} at iteration {it}")
         rtol = _forcing(res_max, opts.tol)
         try:
-            dv, dk = level.step(st, opts, -r.reshape(-1), rtol)
+            chord = _chord_expected(history, opts.tol) and \
+                (pair := level.chord(st, opts, -r.reshape(-1), rtol)) is not None
+            rec.chord = chord
+            dv, dk = pair if chord else level.step(st, opts, -r.reshape(-1), rtol)
         except LinearSolverError as e:
             return outcome(Status.LINEAR_SOLVER_FAILED, f"iteration {it + 1}: {e}")
         if not (level.finite(dv) and np.isfinite(dk)):
@@ -166,6 +176,22 @@ def iterate(level, opts: NewtonOptions, v0: np.ndarray) -> Outcome:
                    f"> tol = {opts.tol:.1e}", opts.maxiter, fevals, history)
 
 
+def _chord_expected(history: list, tol: float) -> bool:
+    r"""Whether the step from the last iterate of ``history`` reuses the step before's matrix (a chord step).
+
+    Where Newton converges quadratically, the chord step contracts the residual about as much as the last Newton
+    step did: from :math:`r` it leaves about :math:`r\,(r / r_{previous})`.  It is taken where that is at most
+    :data:`CHORD_PREDICTED` times ``tol`` (the step expected to be the last), never twice in a row, and never
+    after a step shorter than 1: it spares the assembly of the Newton matrix and the set-up of its solver (measured
+    2026-12-13, Example 6 at 80^3: the fifth fine step, which took the residual from 1.3e-5 to 7e-8 against tol
+    = 1e-5, costs ... instead).  Where it falls short the next step is a Newton step again.
+    """
+    if len(history) < 2 or history[-2].chord or not history[-2].step_length == 1.0:
+        return False
+    r, previous = history[-1].residual_max, history[-2].residual_max
+    return r * (r / previous) <= CHORD_PREDICTED * tol
+
+
 def _forcing(res_max: float, tol: float) -> float:
     r"""The relative tolerance of a Newton step's linear solve: Eisenstat-Walker-type forcing, loose far from the
     solution, never tighter than what the stopping test needs.
@@ -197,9 +223,18 @@ REUSE_CONTRACTION = 0.5
 
 @dataclass
 class _Carry:
-    """What one Newton step hands the next on the same grid: the last factorisation (direct solver)."""
+    """What one Newton step hands the next on the same grid: the last factorisation (direct solver), or the last
+    multigrid solve (its V-cycle and Krylov operator) for a chord step (:func:`_chord_step`).  In the stencil
+    format that holds nothing beyond the hierarchy but the exact matrix's differing rows; on the CSR path (no numba,
+    or PyAMG's smoother) the two CSR matrices stay through the line search, so that every path takes the same
+    steps."""
 
     solve: object = None
+    #: the last step's matrix (direct solver; with numba the Problem's one CSR matrix, valid until the next step),
+    #: and whether ``solve`` is its own factorisation (else one of a step before, which _refine iterated with)
+    matrix: object = None
+    factored: bool = False
+    krylov: object = None
 
 
 def _refine(K, solve, B: np.ndarray, rtol: float):
@@ -256,11 +291,13 @@ def _null_space_step(problem: Problem, st: State, opts, solver, rhs, rtol, carry
     :math:`\varepsilon/\lambda_1 \approx 3\cdot10^{-4}` (an inexact Newton step).
     """
     carry = carry if isinstance(carry, _Carry) else _Carry()
+    # the last multigrid solve's matrix lies in the hierarchy the new one is assembled into: it goes first
+    carry.krylov = None
     exact = solver.name == "direct"
     shift = 0.0 if exact else NULL_SPACE_SHIFT
     if not exact and opts.linearize_density and problem._constants is not None and \
             getattr(solver, "stencil_format", False):
-        y1 = _stencil_step(problem, st, solver, rhs, rtol)
+        y1, carry.krylov = _stencil_step(problem, st, solver, rhs, rtol)
         mean = float(np.mean(y1))
         return y1 - mean, -NULL_SPACE_SHIFT * mean, carry
     if opts.linearize_density and exact:
@@ -275,6 +312,7 @@ def _null_space_step(problem: Problem, st: State, opts, solver, rhs, rtol, carry
         t = time.perf_counter()
         Y = _refine(K, carry.solve, B, rtol) if carry.solve is not None else None
         problem.timer.solve += time.perf_counter() - t
+        carry.matrix, carry.factored = K, Y is None
         if Y is None:
             t = time.perf_counter()
             carry.solve = solver.setup(K)
@@ -282,17 +320,54 @@ def _null_space_step(problem: Problem, st: State, opts, solver, rhs, rtol, carry
             t = time.perf_counter()
             Y = carry.solve(B)
             problem.timer.solve += time.perf_counter() - t
-        y1, y2 = Y[:, 0], Y[:, 1]
-        dk = -y1[problem.pin] / y2[problem.pin]
-        return y1 + dk * y2, dk, carry
-    y1 = _krylov_step(problem, solver, K, M, rhs, rtol)
+        return _pinned_step(problem, Y) + (carry,)
+    y1, carry.krylov = _krylov_step(problem, solver, K, M, rhs, rtol)
     mean = float(np.mean(y1))
     return y1 - mean, -NULL_SPACE_SHIFT * mean, carry
 
 
+def _pinned_step(problem: Problem, Y: np.ndarray):
+    """``(dv, dk)`` from the direct solver's two solutions ``Y`` of the pinned system."""
+    y1, y2 = Y[:, 0], Y[:, 1]
+    dk = -y1[problem.pin] / y2[problem.pin]
+    return y1 + dk * y2, dk
+
+
+def _chord_step(problem: Problem, solver, rhs, rtol, carry):
+    r"""The null-space step of :func:`_null_space_step` with the last step's matrix on the new right-hand side (a
+    chord step): the direct solver's last matrix and factors (:func:`_refine`), or the multigrid solve the stencil
+    path kept (its Krylov operator and V-cycle); nothing is assembled or set up.  ``None`` where the last step kept
+    neither, or where the reused iteration fails or converges slowly (a Newton step is taken instead)."""
+    if not isinstance(carry, _Carry):
+        return None
+    if solver.name == "direct":
+        if carry.solve is None or carry.matrix is None:
+            return None
+        B = np.empty((rhs.size, 2))
+        B[:, 0], B[:, 1] = rhs, 1.0
+        t = time.perf_counter()
+        # the last matrix's own factors solve it; factors of a step before are iterated with on it (_refine)
+        Y = carry.solve(B) if carry.factored else _refine(carry.matrix, carry.solve, B, rtol)
+        problem.timer.solve += time.perf_counter() - t
+        return None if Y is None else _pinned_step(problem, Y)
+    if carry.krylov is None:
+        return None
+    t = time.perf_counter()
+    try:
+        y1 = carry.krylov(rhs, rtol=rtol)
+    except LinearSolverError as e:
+        log.info("cells %s: the chord step failed (%s); a Newton step instead", problem.grid.cells, e)
+        return None
+    finally:
+        problem.timer.solve += time.perf_counter() - t
+    mean = float(np.mean(y1))
+    return y1 - mean, -NULL_SPACE_SHIFT * mean
+
+
 def _krylov_step(problem: Problem, solver, K, M, rhs, rtol):
     """Solve ``K y = rhs`` to ``rtol`` with the V-cycle built from ``M`` (``None``: from ``K``); where the Krylov
-    iteration on ``K`` fails, the monotone ``M`` gives the step.  Set-up and solve are timed on ``problem.timer``."""
+    iteration on ``K`` fails, the monotone ``M`` gives the step.  Set-up and solve are timed on ``problem.timer``.
+    Returns ``y`` and the solve that gave it (``solve(rhs, rtol=...)``, its matrices with it)."""
     t = time.perf_counter()
     solve = solver.setup(K, preconditioner=M)
     problem.timer.setup += time.perf_counter() - t
@@ -305,9 +380,10 @@ def _krylov_step(problem: Problem, solver, K, M, rhs, rtol):
         # the exact derivative is no M-matrix where the drift is strong: the monotone matrix still gives a step
         log.info("cells %s: the exact Newton matrix failed (%s); the monotone one instead", problem.grid.cells, e)
         del solve, K  # the exact matrix's values go before the monotone one's V-cycle is built
-        y = solver.setup(M)(rhs, rtol=rtol)
+        solve = solver.setup(M)
+        y = solve(rhs, rtol=rtol)
     problem.timer.solve += time.perf_counter() - t
-    return y
+    return y, solve
 
 
 def _stencil_step(problem: Problem, st: State, solver, rhs, rtol):
@@ -317,7 +393,8 @@ def _stencil_step(problem: Problem, st: State, solver, rhs, rtol):
     :meth:`~mkgrid.linalg.MultigridSolver.stencil_buffer`), the exact one beside it only where it differs; the
     Krylov iteration applies them as they are.  Why: one array of values per matrix, no CSR copy, no pattern, no
     older generation (measured at 128^3, Example 4: 1.45 kB per vertex at the peak before, see docs/method.md).
-    Returns ``y`` (the solution of :math:`K_\varepsilon y = \kappa - \mu`, mean not yet removed).
+    Returns ``y`` (the solution of :math:`K_\varepsilon y = \kappa - \mu`, mean not yet removed) and the solve
+    that gave it.
     """
     # no reference to the matrices here: where K fails, _krylov_step lets its values go
     return _krylov_step(problem, solver, *problem.newton_stencils(st, solver.stencil_buffer, shift=NULL_SPACE_SHIFT),

@@ -224,8 +224,12 @@ class Problem:
     def newton_matrices(self, state: State, *, shift: float = 0.0, pin: bool = False):
         r"""The exact derivative of the residual, and the monotone matrix to precondition it with.
 
-        Returns ``(K, M)``: :math:`K = L_{A+C} - \beta\cdot\nabla_h` with the control correction :math:`C` in
-        full and the drift by central differences (the residual's :math:`\nabla_h u` is central), and
+        Returns ``(K, M)``: :math:`K = L_A + C : \bar D^2_h - \beta\cdot\nabla_h` with the control correction
+        :math:`C` in full on the central second differences :math:`\bar D^2_h` (the residual depends on
+        :math:`\bar H` through the density alone, and :math:`\bar H`'s cross differences are the mean of the two
+        selected ones: applied with the stencils that :math:`A + C`'s signs select, as before 2026-12-13, the
+        columns of :math:`K` at Example 6's screened vertices were 2-10 % off, and Newton converged linearly
+        there) and the drift by central differences (the residual's :math:`\nabla_h u` is central), and
         :math:`M` the M-matrix of :meth:`matrix` (hybrid drift, :math:`C` scaled back to keep the stencil
         monotone), or ``None`` where the two coincide.  Why: where the drift is strong or the correction
         large (a density varying within a cell, Example 6's line), :math:`M` is only an approximation of the
@@ -236,20 +240,10 @@ class Problem:
         t = time.perf_counter()
         c, C = self._linearisation(state)
         M = self._monotone_matrix(state, c, C, shift, pin)
-        K = self.pattern.operator(self._corrected(state.field.controls, C), self.grid.spacing, c, scheme="central",
-                                  shift=shift, pin=self.pin if pin else None)
+        K = self.pattern.operator(state.field.controls, self.grid.spacing, c, scheme="central", shift=shift,
+                                  pin=self.pin if pin else None, central=_central(C))
         self.timer.assembly += time.perf_counter() - t
         return K, (None if np.array_equal(K.data, M.data) else M)
-
-    def _corrected(self, controls: np.ndarray, C) -> np.ndarray:
-        """The controls with the correction ``C`` of :meth:`_linearisation` added in full (a copy where it has
-        rows; else the controls themselves)."""
-        if C is None or not C[0].size:
-            return controls
-        d = self.grid.dim
-        full = controls.copy()
-        full.reshape(-1, d, d)[C[0]] += C[1]
-        return full
 
     def newton_matrix(self, state: State, *, pin: bool = False):
         r"""The exact derivative :math:`K` of :meth:`newton_matrices` alone (no shift), without the monotone matrix.
@@ -264,8 +258,8 @@ class Problem:
         t = time.perf_counter()
         c, C = self._linearisation(state)
         # the compiled path overwrites the values of the last call's matrix (the NumPy path makes a new one)
-        K = self._exact = self.pattern.operator(self._corrected(state.field.controls, C), self.grid.spacing, c,
-                                                scheme="central", pin=self.pin if pin else None, out=self._exact)
+        K = self._exact = self.pattern.operator(state.field.controls, self.grid.spacing, c, scheme="central",
+                                                pin=self.pin if pin else None, out=self._exact, central=_central(C))
         self.timer.assembly += time.perf_counter() - t
         return K
 
@@ -276,8 +270,9 @@ class Problem:
         (:meth:`mkgrid.linalg.MultigridSolver.stencil_buffer`: the start of the hierarchy's own values).  Returns
         ``(K, M)`` as :class:`mkgrid._vcycle.StencilMatrix`, ``M`` ``None`` where the two coincide; the values are
         those of :meth:`newton_matrices` converted (tested).  Memory: the control correction enters at its rows
-        only (no copy of the controls), and :math:`K` is compared with :math:`M` before it is stored, so where they
-        coincide (Examples 1-5) one array of values is all a Newton step assembles.
+        only (no copy of the controls), and :math:`K` is compared with :math:`M` before it is stored: it holds only
+        the rows where they differ (3-5 % of the rows for Examples 5 and 6 at 80^3, none for Example 4) and shares
+        :math:`M`'s values for the rest, so one array of values is about all a Newton step assembles.
         """
         from .. import _assembly
         from .._vcycle import StencilMatrix
@@ -289,9 +284,8 @@ class Problem:
         controls = state.field.controls.reshape(-1, d, d)
         rows = m_rows = k_rows = None
         if C is not None and C[0].size:
-            rows = C[0]
-            m_rows = _evaluate.monotone_rows(controls, rows, C[1], self._scale2, self._scaled)
-            k_rows = controls[rows] + C[1]
+            rows, k_rows = C
+            m_rows = _evaluate.monotone_rows(controls, rows, k_rows, self._scale2, self._scaled)
         offs = offsets(d)
         codes = _assembly.stencil_codes(d, offs)
         buf = buffer(codes)
@@ -299,14 +293,26 @@ class Problem:
         _assembly.stencil_data(grid.cells, offs, controls, grid.spacing, c, "hybrid", shift, None, rows, m_rows,
                                out=values)
         M = StencilMatrix(values, codes, grid.size, buffer=buf)
+        flags = np.zeros(grid.size, dtype=np.uint8)
         _, differ = _assembly.stencil_data(grid.cells, offs, controls, grid.spacing, c, "central", shift, None, rows,
-                                           k_rows, out=values, compare=True)
+                                           k_rows, out=values, compare=True, central=True, flags=flags)
         K = None
         if differ:
-            K = StencilMatrix(_assembly.stencil_data(grid.cells, offs, controls, grid.spacing, c, "central", shift,
-                                                     None, rows, k_rows)[0], codes, grid.size)
+            # K is M but at the rows where they differ (the screened vertices, and where the drift is upwind)
+            where = np.flatnonzero(flags)
+            del flags
+            K = StencilMatrix(values, codes, grid.size, rows=where,
+                              row_values=_assembly.stencil_data(grid.cells, offs, controls, grid.spacing, c, "central",
+                                                                shift, None, rows, k_rows, central=True,
+                                                                select=where)[0])
         self.timer.assembly += time.perf_counter() - t
         return (M, None) if K is None else (K, M)
+
+
+def _central(C):
+    """The control correction ``(rows, C)`` of :meth:`Problem._linearisation` as the assembly's ``central``
+    argument (``None`` where it has no rows)."""
+    return None if C is None or not C[0].size else C
 
 
 def rms(x) -> float:

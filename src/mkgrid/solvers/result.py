@@ -25,7 +25,8 @@ __all__ = ["IterationRecord", "GridResult", "Outcome", "UNDER_RESOLVED"]
 class IterationRecord:
     r"""One iteration: residual :math:`\|\mathbf R\|` (RMS; for ``newton``/``policy`` of
     :math:`\mu-\kappa`), its maximum, :math:`\|\mathbf U^{(m+1)}-\mathbf U^{(m)}\|`,
-    and solver-specific numbers."""
+    and solver-specific numbers (``chord``: the step from this iterate reused the last step's matrix,
+    :func:`mkgrid.solvers.newton.iterate`)."""
 
     iteration: int
     residual: float
@@ -36,6 +37,7 @@ class IterationRecord:
     step_length: float = float("nan")
     function_evaluations: int = 0
     grid_n: int = 0
+    chord: bool = False
 
 
 @dataclass
