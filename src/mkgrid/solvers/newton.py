@@ -183,8 +183,9 @@ def _chord_expected(history: list, tol: float) -> bool:
     step did: from :math:`r` it leaves about :math:`r\,(r / r_{previous})`.  It is taken where that is at most
     :data:`CHORD_PREDICTED` times ``tol`` (the step expected to be the last), never twice in a row, and never
     after a step shorter than 1: it spares the assembly of the Newton matrix and the set-up of its solver (measured
-    2026-12-13, Example 6 at 80^3: the fifth fine step, which took the residual from 1.3e-5 to 7e-8 against tol
-    = 1e-5, costs ... instead).  Where it falls short the next step is a Newton step again.
+    2026-12-13, 2 cores AMD EPYC, Example 6 at 80^3: the fourth fine step took the residual from 1.3e-5 to 9.8e-8
+    against tol = 1e-5 as a chord step, the assembly of the solve 0.65 -> 0.53 s).  Where it falls short the
+    next step is a Newton step again.
     """
     if len(history) < 2 or history[-2].chord or not history[-2].step_length == 1.0:
         return False
