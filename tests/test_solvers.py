@@ -289,7 +289,8 @@ def test_3d_z_independent_density_matches_2d(average):
         r3 = mkgrid.solve(lambda x, y, z: fn(x, y) + 0 * z, n=n, dim=3, tol=1e-11, average_density=average)
         assert r2.converged and r3.converged
         g3 = Grid(n, 3)
-        assert np.abs(r3.vertices[..., 2] - g3.points[..., 2]).max() < 1e-12
+        # z stays put to the solve's own tolerance (a residual of 1e-11 moves vertices by about 1e-12)
+        assert np.abs(r3.vertices[..., 2] - g3.points[..., 2]).max() < 1e-11
         # every z-slice is the same ...
         assert np.abs(r3.vertices[..., :2] - r3.vertices[:, :, :1, :2]).max() < 1e-10
         # ... and equal to the 2-D grid up to the compatibility constant kappa,
@@ -482,7 +483,7 @@ def test_chord_is_expected_only_where_quadratic_convergence_predicts_the_last_st
     assert not _chord_expected(history((2.8e-3, 1.0, True), (1.3e-5, float("nan"), False)), tol)
 
 
-@pytest.mark.parametrize("number, n, solver", [(1, 16, "direct"), (3, 32, "direct"), (5, 20, "multigrid"),
+@pytest.mark.parametrize("number, n, solver", [(1, 16, "direct"), (3, 32, "direct"), (2, 40, "multigrid"),
                                                (3, 40, "multigrid")])
 def test_chord_steps_end_at_the_tight_answer(number, n, solver):
     """Where the last step of a level reuses the step before's matrix (its LU factors, or its V-cycle and Krylov

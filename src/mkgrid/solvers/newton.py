@@ -197,16 +197,27 @@ def _forcing(res_max: float, tol: float) -> float:
     r"""The relative tolerance of a Newton step's linear solve: Eisenstat-Walker-type forcing, loose far from the
     solution, never tighter than what the stopping test needs.
 
-    :math:`\eta = \min(10^{-2}, \max(\eta_0, 0.1\,tol/r))` with :math:`\eta_0 = r` while :math:`r^2 \ge tol` and
-    :math:`\eta_0 = r^2` once :math:`r^2 < tol`.  Why: far from the solution the step's residual falls by its
+    :math:`\eta = \min(\eta_{max}, \max(\eta_0, 0.1\,tol/r))` (:data:`FORCING_MAX`) with :math:`\eta_0 = r`
+    while :math:`r^2 \ge tol` and :math:`\eta_0 = r^2` once :math:`r^2 < tol`.  Why: far from the solution the step's residual falls by its
     nonlinear part (about 0.03 on Example 4's first fine step at 80^3), far more than a linear solve to :math:`r`
     leaves, so :math:`r^2` over-solved it; the step expected to be the last (quadratic convergence gives about
     :math:`r^2 < tol`) must not be held above tol by its linear error (with :math:`r` throughout, Example 1 at 80^2
     took a third fine step, its second ending at 1.01e-5 against tol = 1e-5).  Measured 2026-12-13 (2 cores AMD
     EPYC, best of 3 side by side in one process, two runs): the same Newton steps on Examples 1, 3-6 from 32^2 to
     512^2 and at 80^3; :math:`r^2 \to r`: Example 4 at 80^3 1.73 -> 1.61 s, Example 1 at 512^2 0.41 -> 0.36 s;
-    :math:`r \to` this rule: Example 4 at 80^3 1.53 -> 1.46 s, Example 1 at 80^2 0.027 -> 0.023 s."""
-    return min(1e-2, max(res_max if res_max * res_max >= tol else res_max * res_max, 0.1 * tol / res_max, 1e-10))
+    :math:`r \to` this rule: Example 4 at 80^3 1.53 -> 1.46 s, Example 1 at 80^2 0.027 -> 0.023 s.  The cap
+    :math:`\eta_{max}` only binds on first steps (r > 0.01, from an interpolated coarse solution); see
+    :data:`FORCING_MAX`."""
+    return min(FORCING_MAX, max(res_max if res_max * res_max >= tol else res_max * res_max, 0.1 * tol / res_max,
+                                1e-10))
+
+
+#: the loosest relative tolerance of a Newton step's linear solve (:func:`_forcing`).  Measured 2026-12-13 (2 cores
+#: AMD EPYC, best of 2 in one process, after the central control correction): 1e-2 -> 3e-2 gave Example 4 at 80^3
+#: 5 -> 4 linear iterations, 1.60 -> 1.45 s; Example 6 at 80^3 4 -> 3 fine steps, 2.78 -> 2.44 s; Examples 1-6 at
+#: 32^2 ... 1024^2, 40^3 and 128^3 the same Newton steps and times to noise, but Example 2 at 64^2, 2 -> 3 fine steps
+#: (15 -> 16 ms); 5e-2 and 1e-1 gave the same steps as 3e-2 on these.  The hard-density suite keeps its statuses.
+FORCING_MAX = 3e-2
 
 
 #: shift of the multigrid variant of the null-space step (operator scale: the
