@@ -535,17 +535,15 @@ def _stencil_row(row, outer, i, mlen, last, r, cpos, first, m, centre, controls,
     n_off = cpos.shape[1]
     state = _row_state(outer, i, mlen, last)
     # the controls of the row: its own, or the ones given for the rows ``rows`` (sorted), or its own with those
-    # added as the central correction
+    # added as the central correction; one call of the inlined _put (each call is a copy of it to compile)
+    C, crow, xrow = controls, row, -1
     if r < rows.shape[0] and rows[r] == row:
         if central:
-            _put(coef, 0, iota, controls, row, drift, row, has_drift, mode, inv_pair, hk2, two_h, hs, row_controls,
-                 r)
+            xrow = r
         else:
-            _put(coef, 0, iota, row_controls, r, drift, row, has_drift, mode, inv_pair, hk2, two_h, hs,
-                 row_controls, -1)
+            C, crow = row_controls, r
         r += 1
-    else:
-        _put(coef, 0, iota, controls, row, drift, row, has_drift, mode, inv_pair, hk2, two_h, hs, row_controls, -1)
+    _put(coef, 0, iota, C, crow, drift, row, has_drift, mode, inv_pair, hk2, two_h, hs, row_controls, xrow)
     if state == 0:
         for j in range(n_off):
             vals[cpos[0, j]] = coef[j]
