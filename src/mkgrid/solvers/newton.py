@@ -198,8 +198,9 @@ def _forcing(res_max: float, tol: float) -> float:
     solution, never tighter than what the stopping test needs.
 
     :math:`\eta = \min(\eta_{max}, \max(\eta_0, 0.1\,tol/r))` (:data:`FORCING_MAX`) with :math:`\eta_0 = r`
-    while :math:`r^2 \ge tol` and :math:`\eta_0 = r^2` once :math:`r^2 < tol`.  Why: far from the solution the step's residual falls by its
-    nonlinear part (about 0.03 on Example 4's first fine step at 80^3), far more than a linear solve to :math:`r`
+    while :math:`r^2 \ge tol` and :math:`\eta_0 = r^2` once :math:`r^2 < tol`.  Why: far from the solution the
+    step's residual falls by its nonlinear part (about 0.03 on Example 4's first fine step at 80^3), far more than
+    a linear solve to :math:`r`
     leaves, so :math:`r^2` over-solved it; the step expected to be the last (quadratic convergence gives about
     :math:`r^2 < tol`) must not be held above tol by its linear error (with :math:`r` throughout, Example 1 at 80^2
     took a third fine step, its second ending at 1.01e-5 against tol = 1e-5).  Measured 2026-12-13 (2 cores AMD
