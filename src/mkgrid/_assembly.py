@@ -390,7 +390,7 @@ def _put(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_h
 
 @njit(cache=True, parallel=True)
 def _fill_data(cells, slot, first, weights, indptr, diagonal, controls, drift, has_drift, mode, inv_pair, hk2,
-               two_h, hs, shift, pin, rows, central, data):
+               two_h, hs, shift, pin, rows, corrections, data):
     n_off = slot.shape[1]
     m = cells[cells.shape[0] - 1] + 1
     last = weights[cells.shape[0] - 1]
@@ -405,19 +405,19 @@ def _fill_data(cells, slot, first, weights, indptr, diagonal, controls, drift, h
             row = line * m + i
             state = _row_state(outer, i, m, last)
             ptr = np.int64(indptr[row])
-            # the central correction of the row, where ``rows`` (sorted) has it
+            # the central correction of the row, ``corrections[xrow]``, where ``rows`` (sorted) has it
             xrow = -1
             if r < rows.shape[0] and rows[r] == row:
                 xrow = r
                 r += 1
             if state == 0:
                 _put(data, ptr, inside, controls, row, drift, row, has_drift, mode, inv_pair, hk2, two_h, hs,
-                     central, xrow)
+                     corrections, xrow)
             else:
                 # on a face: each offset into its merged column in offset order, the first by assignment (the
                 # order of StencilPattern.assemble: the gather, then np.add.at)
-                _put(coef, 0, iota, controls, row, drift, row, has_drift, mode, inv_pair, hk2, two_h, hs, central,
-                     xrow)
+                _put(coef, 0, iota, controls, row, drift, row, has_drift, mode, inv_pair, hk2, two_h, hs,
+                     corrections, xrow)
                 for j in range(n_off):
                     if first[state, j]:
                         data[ptr + slot[state, j]] = coef[j]
@@ -471,21 +471,21 @@ def operator_data(cells, offs, indptr, diagonal, controls, hs, drift=None, schem
         raise ValueError(f"pin must be a row index in [0, {n}), got {pin}")
     if out is not None and (out.shape != (int(indptr[-1]),) or out.dtype != np.float64 or not out.flags.c_contiguous):
         raise ValueError(f"out must be a contiguous float array of {int(indptr[-1])} values")
-    rows, central = _central_rows(central, d)
+    rows, corrections = _row_arrays(central, d)
     data = np.empty(int(indptr[-1])) if out is None else out
     _fill_data(cells, slot, first, weights, indptr, diagonal, controls, drift, drift.shape[0] == n,
                _SCHEMES.index(scheme) if drift.shape[0] == n else 0, inv_pair, hk2, two_h, hs, float(shift), pin,
-               rows, central, data)
+               rows, corrections, data)
     return data
 
 
-def _central_rows(central, d: int):
-    """``(rows, C)`` of a central correction as the kernels take them (int64 rows, ``(m, d, d)`` floats; empty
-    for ``None``)."""
-    if central is None:
+def _row_arrays(pair, d: int):
+    """``(rows, matrices)`` given for a few rows (a central correction, or controls that replace a row's) as the
+    kernels take them: sorted int64 rows and ``(m, d, d)`` floats, both contiguous; empty for ``None``."""
+    if pair is None:
         return np.zeros(0, dtype=np.int64), np.zeros((0, d, d))
-    rows = np.ascontiguousarray(central[0], dtype=np.int64)
-    return rows, np.ascontiguousarray(central[1], dtype=np.float64).reshape(rows.size, d, d)
+    rows = np.ascontiguousarray(pair[0], dtype=np.int64)
+    return rows, np.ascontiguousarray(pair[1], dtype=np.float64).reshape(rows.size, d, d)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -654,10 +654,7 @@ def stencil_data(cells, offs, controls, hs, drift=None, scheme="upwind", shift=0
         drift = np.ascontiguousarray(drift.reshape(n, d), dtype=np.float64)
     else:
         drift = np.zeros((1, d))
-    if rows is None:
-        rows, row_controls = np.zeros(0, dtype=np.int64), np.zeros((0, d, d))
-    rows = np.ascontiguousarray(rows, dtype=np.int64)
-    row_controls = np.ascontiguousarray(row_controls, dtype=np.float64).reshape(rows.size, d, d)
+    rows, row_controls = _row_arrays(None if rows is None else (rows, row_controls), d)
     inv_pair = np.array([1.0 / (hs[k] * hs[l]) for k in range(d) for l in range(k + 1, d)], dtype=np.float64)
     hk2 = np.array([hs[k] ** 2 for k in range(d)], dtype=np.float64)
     two_h = np.array([2 * hs[k] for k in range(d)], dtype=np.float64)

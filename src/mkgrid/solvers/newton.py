@@ -311,8 +311,7 @@ def _null_space_step(problem: Problem, st: State, opts, solver, rhs, rtol, carry
     if not exact and opts.linearize_density and problem._constants is not None and \
             getattr(solver, "stencil_format", False):
         y1, carry.krylov = _stencil_step(problem, st, solver, rhs, rtol)
-        mean = float(np.mean(y1))
-        return y1 - mean, -NULL_SPACE_SHIFT * mean, carry
+        return _shifted_step(y1) + (carry,)
     if opts.linearize_density and exact:
         K = problem.newton_matrix(st, pin=True)  # the direct solver never reads the monotone matrix
     elif opts.linearize_density:
@@ -335,8 +334,13 @@ def _null_space_step(problem: Problem, st: State, opts, solver, rhs, rtol, carry
             problem.timer.solve += time.perf_counter() - t
         return _pinned_step(problem, Y) + (carry,)
     y1, carry.krylov = _krylov_step(problem, solver, K, M, rhs, rtol)
+    return _shifted_step(y1) + (carry,)
+
+
+def _shifted_step(y1: np.ndarray):
+    """``(dv, dk)`` from the multigrid solver's solution ``y1`` of the shifted system (its mean removed)."""
     mean = float(np.mean(y1))
-    return y1 - mean, -NULL_SPACE_SHIFT * mean, carry
+    return y1 - mean, -NULL_SPACE_SHIFT * mean
 
 
 def _pinned_step(problem: Problem, Y: np.ndarray):
@@ -373,8 +377,7 @@ def _chord_step(problem: Problem, solver, rhs, rtol, carry):
         return None
     finally:
         problem.timer.solve += time.perf_counter() - t
-    mean = float(np.mean(y1))
-    return y1 - mean, -NULL_SPACE_SHIFT * mean
+    return _shifted_step(y1)
 
 
 def _krylov_step(problem: Problem, solver, K, M, rhs, rtol):
