@@ -69,3 +69,24 @@ def test_an_unwritable_or_unknown_cache_is_not_called_cold(monkeypatch):
     monkeypatch.setattr(_compile.os, "access", lambda path, mode: False)
     assert _compile._is_cold(_bandlu) is None
     assert _compile._is_cold(logging) is None  # no kernels at all
+
+
+def test_kernel_modules_record_the_kernel_sources_compiled_into_them():
+    """numba keys each module's cache on the module's own source, but a kernel that calls or inlines another
+    module's kernels holds their compiled code: such a module records those modules' sha256 (COMPILED_FROM), so
+    that its source, and with it its cache, changes whenever theirs does."""
+    import ast
+    import hashlib
+    import importlib
+
+    root = Path(_compile.__file__).resolve().parent
+    for name in _compile.KERNEL_MODULES:
+        tree = ast.parse((root / f"{name}.py").read_text())
+        imported = {node.module for node in ast.walk(tree)
+                    if isinstance(node, ast.ImportFrom) and node.level == 1 and node.module in _compile.KERNEL_MODULES}
+        recorded = getattr(importlib.import_module(f"mkgrid.{name}"), "COMPILED_FROM", {})
+        assert set(recorded) == imported, name
+        for dep, digest in recorded.items():
+            actual = hashlib.sha256((root / f"{dep}.py").read_bytes().replace(b"\r\n", b"\n")).hexdigest()
+            assert digest == actual, (f"mkgrid/{name}.py compiles {dep}'s kernels: set COMPILED_FROM[{dep!r}] = "
+                                      f"{actual!r}")

@@ -256,6 +256,44 @@ def test_discrete_max_3d_vs_brute_force():
     assert n_partly_inadmissible >= 4
 
 
+@pytest.mark.parametrize("positive", [True, False])
+def test_discrete_max_3d_at_reflected_vertices_vs_brute_force(positive):
+    """Vertices on a face normal to an axis k: the two pairs with k have opposite stencils (D- = -D+), as even
+    reflection makes them.  With both D+ > 0 the maximum has those two controls zero (the normal axis decouples:
+    the kernel's shortcut); with other signs it is searched over one of each mirrored pair.  Either way the value
+    is the brute force's over all sign combinations, and the controls attain it."""
+    rng = np.random.default_rng(41 if positive else 43)
+    for case in range(6):
+        k = case % 3
+        p, q = [(0, 1), (0, 2), (1, 2)][k]
+        diag = rng.uniform(-0.6, 0.6, size=3)
+        cp = rng.uniform(-0.5, 0.5, size=3)
+        cm = rng.uniform(-0.5, 0.5, size=3)
+        if positive:
+            cp[p], cp[q] = abs(cp[p]) + 0.05, abs(cp[q]) + 0.05
+        else:
+            cp[p], cp[q] = -abs(cp[p]) - 0.05, (1 if case % 2 else -1) * (abs(cp[q]) + 0.05)
+        cm[p], cm[q] = -cp[p], -cp[q]
+        f = rng.uniform(0.3, 2.0)
+        fld = optimal_controls(diag[None], cp[None], cm[None], np.array([f]))
+        value = float(fld.value[0])
+        bf = max(brute_force(_hess(diag, [cp[t] if s > 0 else cm[t] for t, s in enumerate(signs)], 3), f,
+                             signs=signs, starts=3, seed=case) for signs in product((1, -1), repeat=3))
+        assert bf <= value + 1e-9, (case, bf, value)
+        assert bf >= value - 1e-6, (case, bf, value)
+        one = type(fld)(*(np.asarray(a)[0] for a in (fld.value, fld.controls, fld.hessian, fld.source,
+                                                      fld.constrained)))
+        _check_field(one, diag, cp, cm, f, 3)
+        (i, j), (r, s) = PAIRS[3][p], PAIRS[3][q]
+        if positive:
+            assert one.controls[i, j] == 0.0 and one.controls[r, s] == 0.0 and bool(one.constrained)
+        else:
+            assert abs(one.controls[i, j]) > 1e-6  # a reward for the control: not on the decoupled face
+        # the NumPy reference (its own search over all combinations and faces) gives the same maximum
+        ref = optimal_controls(diag[None], cp[None], cm[None], np.array([f]), kernels="numpy")
+        assert float(ref.value[0]) == pytest.approx(value, rel=1e-13, abs=1e-13)
+
+
 def test_discrete_max_batched_equals_pointwise():
     rng = np.random.default_rng(5)
     S = (4, 5)

@@ -1,11 +1,15 @@
-"""The cheaper face search of the 3-D controls kernel gives the same bits as the kernel before it.
+"""The shortcuts of the 3-D controls kernel against its full search.
 
-The reference below is the face search of ``mkgrid._kernels`` before the
-change (``_path_face`` filled the face's controls for every face searched and
-computed its fallback start in full); the helpers it calls are unchanged.
-Every output -- value, controls, Hessian, face flag -- must be equal to the
-last bit, on the inputs of solves (Examples 4-6, whose boundary vertices take
-the face search) and on random ones.
+The reference below is the kernel's search as it was before its shortcuts
+(every combination, the weak-duality bounds and every face the bounds allow;
+``_path_face`` filling the face's controls for every face and computing its
+fallback start in full); the helpers it calls are unchanged.  The kernel now
+also stops at the three faces of a vertex whose reflected axis decouples and
+searches one of each pair of mirrored combinations and faces
+(:func:`mkgrid._kernels._vertex`).  Its value must be the reference's to
+rounding, its face flag the same; its controls the reference's, or -- where two
+stencils tie exactly (opposite cross stencils) -- another maximiser: admissible
+for the stencils they select and of the same value.
 """
 
 import importlib.util
@@ -164,19 +168,35 @@ def _same_bits(a, b):
 
 
 def _check(diag, cp, cm, f):
+    """The kernel against the full search; returns the face flags and which vertices' controls differ."""
     from mkgrid import _evaluate, _kernels
+    from mkgrid.controls import hjb_objective
 
     args = (diag, cp, cm, f, 1e-12, _evaluate._COMBOS, _evaluate._FACES)
     ref = _reference(*args)
-    new = _kernels.optimal_controls_3d(*args)
-    for r, x in zip(ref, new):
-        assert _same_bits(r, x)
-    # the solver's entry (serial and parallel), which inlines the same per-vertex function
+    value, controls, hess, constrained = _kernels.optimal_controls_3d(*args)
+    assert np.max(np.abs(value - ref[0]) / (1.0 + np.abs(ref[0]))) < 1e-14
+    assert np.array_equal(constrained, ref[3])
+    n = f.size
+    differ = np.abs(controls - ref[1]).reshape(n, 9).max(axis=1) > 1e-12
+    if differ.any():
+        # an exact tie needs two opposite cross stencils (a stencil and its mirror of equal value) ...
+        assert np.all(np.any(cp[differ] + cm[differ] == 0.0, axis=1))
+        # ... and the other maximiser is one: unit trace, positive semi-definite, of the same value with the
+        # stencils its signs select (the Hessian the kernel returns with it)
+        A, H = controls[differ], hess[differ]
+        assert np.allclose(np.trace(A, axis1=1, axis2=2), 1.0, atol=1e-12)
+        assert np.linalg.eigvalsh(A).min() >= -1e-12
+        assert np.max(np.abs(hjb_objective(A, H, f[differ]) - value[differ])) < 1e-11
+        for p, (k, l) in enumerate(((0, 1), (0, 2), (1, 2))):
+            a, h = A[:, k, l], H[:, k, l]
+            assert np.array_equal(h[a > 0], cp[differ][a > 0, p]) and np.array_equal(h[a < 0], cm[differ][a < 0, p])
+    # the solver's entry (serial and parallel), which inlines the same per-vertex function: equal to the last bit
     for parallel in (False, True):
         field = _evaluate.controls(diag, cp, cm, f, parallel=parallel)
-        assert _same_bits(field.value, ref[0]) and _same_bits(field.controls, ref[1])
-        assert _same_bits(field.hessian, ref[2]) and np.array_equal(field.constrained, ref[3])
-    return ref[3]
+        assert _same_bits(field.value, value) and _same_bits(field.controls, controls)
+        assert _same_bits(field.hessian, hess) and np.array_equal(field.constrained, constrained)
+    return constrained, differ
 
 
 @pytest.mark.parametrize("example", [4, 5, 6])
@@ -199,8 +219,16 @@ def test_face_search_bit_identical_on_solve_inputs(example, monkeypatch):
     inputs = [c for c in captured if c[3].size == fine]
     assert inputs
     for diag, cp, cm, f in (inputs[0], inputs[-1]):
-        constrained = _check(diag, cp, cm, f)
+        constrained, _ = _check(diag, cp, cm, f)
         assert constrained.any()  # the face search ran
+        # the reflected faces' mirrored pairs, and among them those that decouple: both shortcuts ran
+        mirrored = np.zeros(f.size, dtype=bool)
+        decoupled = np.zeros(f.size, dtype=bool)
+        for p, q in ((0, 1), (0, 2), (1, 2)):
+            both = (cp[:, p] + cm[:, p] == 0.0) & (cp[:, q] + cm[:, q] == 0.0)
+            mirrored |= both
+            decoupled |= both & (cp[:, p] > 0) & (cp[:, q] > 0)
+        assert (constrained & decoupled).any() and (constrained & mirrored & ~decoupled).any()
 
 
 @pytest.mark.parametrize("scale", [1e-6, 1e-3, 0.1, 0.5, 2.0])
@@ -215,3 +243,23 @@ def test_face_search_bit_identical_on_random_inputs(scale):
     f = rng.uniform(0.1, 3.0, n)
     f[:5] = 0.0
     _check(diag, cp, cm, f)
+
+
+@pytest.mark.parametrize("scale", [1e-3, 0.1, 1.0])
+def test_mirrored_vertices_against_the_full_search(scale):
+    """Inputs shaped like reflected boundary vertices: an axis (or two, an edge) whose two pairs have opposite
+    cross stencils, with both signs of w; the third pair free (so that the optimum is unique up to the mirror)."""
+    rng = np.random.default_rng(int(scale * 1000) + 3)
+    n = 30000
+    diag = rng.normal(0, scale, (n, 3))
+    cp = rng.normal(0, scale, (n, 3))
+    cm = cp + rng.normal(0, scale, (n, 3))
+    axis = rng.integers(0, 3, n)
+    for k, (p, q) in enumerate(((0, 1), (0, 2), (1, 2))):
+        on = axis == k
+        cm[on, p], cm[on, q] = -cp[on, p], -cp[on, q]
+    edge = rng.random(n) < 0.1  # two axes: every pair opposite
+    cm[edge] = -cp[edge]
+    f = rng.uniform(0.1, 3.0, n)
+    constrained, differ = _check(diag, cp, cm, f)
+    assert constrained.mean() > 0.2

@@ -41,6 +41,12 @@ from numba import njit, prange
 
 from ._kernels import _vertex, _vertex_2d
 
+#: the sha256 of each kernel module whose functions are compiled into this module's kernels (``_kernels.py``'s
+#: per-vertex maxima, inlined).  numba keys a module's cache on that module's own source alone: without this line,
+#: which changes with ``_kernels.py``, an edit there alone would keep loading the old compiled code here (found
+#: 2026-12-13 with numba 0.68).  ``tests/test_compile.py`` checks that it follows the file.
+COMPILED_FROM = {"_kernels": "908718012f55683f93c7e4b2ffcaee0012c08160469e6a581f4afa7fa0f6cdf0"}
+
 __all__ = ["differences", "controls", "screen", "monotone_sum", "gauss_points", "inside", "blend", "drift",
            "monotone_rows", "single_threaded", "SERIAL_BELOW", "warm_up"]
 

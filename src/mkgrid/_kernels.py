@@ -20,7 +20,11 @@ A face's controls are formed only where its value can win, and its start
 skips the two powers of its fallback where ``upper`` is provably the smaller
 (measured, one thread, Examples 4 and 6 at 80^3: the uncertified vertices --
 9 and 4 % of them, mostly on the boundary, nearly all searching the faces --
-in 0.61-0.65 of the time before, all vertices 0.83-0.90, bit-identical).
+in 0.61-0.65 of the time before, all vertices 0.83-0.90, bit-identical).  On the reflected faces a mirrored
+axis halves the search and, where its two pairs' stencils both penalise the control, decouples it
+(:func:`_mirror_axis`, :func:`_decoupled`); with the cheaper root solves (:func:`_upper_root`, Newton's stop),
+measured, one thread, Example 4 at 80^3: the whole kernel in 0.75 of the time before, the values equal to
+rounding (``docs/method.md``).
 """
 
 from __future__ import annotations
@@ -56,8 +60,33 @@ def _newton3(a, b, c, x, y, z, f, mu):
     for _ in range(60):
         p = ((mu + c2) * mu + c1) * mu + c0 - f
         dp = (3.0 * mu + 2.0 * c2) * mu + c1
-        mu, done = _descend(mu, p, dp)
-        if done:
+        step = p / dp if dp > 0 else 0.0
+        if step < 0:
+            step = 0.0
+        mu -= step
+        # after a step s Newton leaves about K s^2 with K = p''/(2p') > 0 (quadratic convergence): stop once that
+        # is a tenth of the step test's tolerance, one evaluation of p before the step test would
+        tol = 1e-15 * (1.0 + abs(mu))
+        if step <= tol or step * step * (3.0 * (mu + step) + c2) <= 0.1 * tol * dp:
+            break
+    return mu
+
+
+@njit(cache=True)
+def _upper_root(a, b, c, x, y, z, f, mu):
+    """An upper bound of :func:`_newton3`'s root, close to it: the same monotone iteration, stopped once a step is
+    below ``1e-6`` relative (the iterates never pass the root, and the next one would be ~1e-12 from it)."""
+    c2 = a + b + c
+    c1 = a * b - x * x + a * c - y * y + b * c - z * z
+    c0 = _det3(a, b, c, x, y, z)
+    for _ in range(60):
+        p = ((mu + c2) * mu + c1) * mu + c0 - f
+        dp = (3.0 * mu + 2.0 * c2) * mu + c1
+        step = p / dp if dp > 0 else 0.0
+        if step < 0:
+            step = 0.0
+        mu -= step
+        if step <= 1e-6 * (1.0 + abs(mu)):
             break
     return mu
 
@@ -178,7 +207,8 @@ def _certified(a, b, c, cp, cm, f, f13, tol, best_A, best_H):
     optimal control of :math:`\bar H`.
     """
     xm, ym, zm = 0.5 * (cp[0] + cm[0]), 0.5 * (cp[1] + cm[1]), 0.5 * (cp[2] + cm[2])
-    mum = _newton3(a, b, c, xm, ym, zm, f, _gershgorin_start(a, b, c, xm, ym, zm, f13))
+    # the mean's root only predicts the signs and bounds the others' starts: an upper bound close to it will do
+    mum = _upper_root(a, b, c, xm, ym, zm, f, _gershgorin_start(a, b, c, xm, ym, zm, f13))
     r0 = 1 if ym * zm - xm * (c + mum) >= 0 else -1
     r1 = 1 if xm * zm - ym * (b + mum) >= 0 else -1
     r2 = 1 if xm * ym - (a + mum) * zm >= 0 else -1
@@ -213,33 +243,104 @@ def _certified(a, b, c, cp, cm, f, f13, tol, best_A, best_H):
 
 
 @njit(cache=True, inline="always")
+def _mirror_axis(cp, cm):
+    r"""``(p, q)``, the pairs (indices of :math:`(0,1), (0,2), (1,2)`) of the first axis whose two pairs have
+    opposite cross stencils, :math:`D^-_p = -D^+_p` and :math:`D^-_q = -D^+_q` exactly; ``(-1, -1)`` where no axis
+    has.  The even reflection across a face normal to the axis makes them so, bit for bit (every operation of the
+    two differences is the other's negated); a sum is zero exactly when one value is the other negated."""
+    e0, e1, e2 = cp[0] + cm[0] == 0.0, cp[1] + cm[1] == 0.0, cp[2] + cm[2] == 0.0
+    if e0 and e1:
+        return 0, 1
+    if e0 and e2:
+        return 0, 2
+    if e1 and e2:
+        return 1, 2
+    return -1, -1
+
+
+@njit(cache=True, inline="always")
+def _decoupled(a, b, c, cp, cm, f, f13, tol, p, q, A, best_A, best_H):
+    r"""The maximum where the mirrored axis decouples (:func:`_mirror_axis` gave ``p, q``); returns the value, or
+    NaN where it does not apply.
+
+    It applies where :math:`w_p = D^+_p > 0` and :math:`w_q > 0`.  Then every admissible :math:`A` pays
+    :math:`-2\alpha_p D^{\sigma_p}_p = -2|\alpha_p| w_p \le 0`, and the :math:`A'` with
+    :math:`\alpha_p = \alpha_q = 0` (block diagonal: still positive semi-definite, same trace) does at least as
+    well on both counts: the linear terms vanish and :math:`\det A' = \alpha_{kk}\det A_{rest} \ge \det A`
+    (Fischer's inequality).  So the maximum lies on the three faces with :math:`\alpha_p = \alpha_q = 0` (the
+    third pair's sign +, -, 0), searched here in the face search's order: the same value without the eight
+    combinations, their bounds and the other sixteen faces.
+    """
+    if not (cp[p] > 0.0 and cp[q] > 0.0):
+        return np.nan
+    r = 3 - p - q
+    best = -np.inf
+    sig = 0
+    for s in (1, -1, 0):
+        e = cp[r] if s > 0 else (cm[r] if s < 0 else 0.0)
+        x = e if r == 0 else 0.0
+        y = e if r == 1 else 0.0
+        z = e if r == 2 else 0.0
+        mu = _newton3(a, b, c, x, y, z, f, _gershgorin_start(a, b, c, x, y, z, f13))
+        if not mu > best:
+            continue
+        _inverse_into(a + mu, b + mu, c + mu, x, y, z, A)
+        entry = A[0, 1] if r == 0 else (A[0, 2] if r == 1 else A[1, 2])
+        if s * entry >= -tol:
+            best, sig = mu, s
+            best_A[:, :] = A
+            _store_hessian(best_H, a, b, c, x, y, z)
+    _match_stencil(best_A, sig if r == 0 else 0, sig if r == 1 else 0, sig if r == 2 else 0)
+    return best
+
+
+@njit(cache=True, inline="always")
 def _vertex(d, cp, cm, f, tol, combos, faces, A, best_A, best_H, mus, oks):
-    """Exact discrete maximum at one vertex; returns (value, constrained)."""
+    r"""Exact discrete maximum at one vertex; returns (value, constrained).
+
+    Where an axis is mirrored (:func:`_mirror_axis`: pairs ``p, q``), flipping the signs of both pairs maps each
+    combination and face onto one of equal value: :math:`A \mapsto DAD` and :math:`H \mapsto DHD` with
+    :math:`D` the reflection of that axis leave :math:`\mathrm{tr}(AH)` and :math:`\det A` as they are (and every
+    root bit for bit: only squares and the product of the three cross entries enter).  Only one of each pair is
+    searched, the first in the search's order, which wins an exact tie anyway.
+    """
     a, b, c = 1.0 + d[0], 1.0 + d[1], 1.0 + d[2]
     f13 = f ** (1.0 / 3.0)
+    p, q = _mirror_axis(cp, cm)
+    if p >= 0:
+        split = _decoupled(a, b, c, cp, cm, f, f13, tol, p, q, A, best_A, best_H)
+        if split == split:
+            return split, True
     quick = _certified(a, b, c, cp, cm, f, f13, tol, best_A, best_H)
     if quick == quick:
         return quick, False
+    # the combination index has bit 4, 2, 1 for a minus sign on pair 0, 1, 2: the mirror flips pairs p and q
+    mirror = 0 if p < 0 else (4 >> p) | (4 >> q)
+    first = 4 >> p if p >= 0 else 0  # the mirrored combinations are those with this bit set (and come later)
     best = -np.inf
     top = -np.inf
     sig0 = sig1 = sig2 = 0
     x0 = y0 = z0 = 0.0
     mu0 = 0.0
-    for q in range(8):
-        s0, s1, s2 = combos[q, 0], combos[q, 1], combos[q, 2]
+    for qc in range(8):
+        if qc & first:
+            mus[qc] = mus[qc ^ mirror]
+            oks[qc] = oks[qc ^ mirror]
+            continue
+        s0, s1, s2 = combos[qc, 0], combos[qc, 1], combos[qc, 2]
         x = cp[0] if s0 > 0 else cm[0]
         y = cp[1] if s1 > 0 else cm[1]
         z = cp[2] if s2 > 0 else cm[2]
-        if q == 0:
+        if qc == 0:
             start = _gershgorin_start(a, b, c, x, y, z, f13)
         else:
             start = mu0 + np.sqrt(2.0 * ((x - x0) ** 2 + (y - y0) ** 2 + (z - z0) ** 2))
         mu = _newton3(a, b, c, x, y, z, f, start)
-        if q == 0:
+        if qc == 0:
             x0, y0, z0, mu0 = x, y, z, mu
         ok = _admissible_full(a + mu, b + mu, c + mu, x, y, z, s0, s1, s2, tol)
-        mus[q] = mu
-        oks[q] = ok
+        mus[qc] = mu
+        oks[qc] = ok
         top = max(top, mu)
         if ok and mu > best:
             best = mu
@@ -250,24 +351,31 @@ def _vertex(d, cp, cm, f, tol, combos, faces, A, best_A, best_H, mus, oks):
     if top > best:
         # weak-duality bound of each inadmissible combination that promises more
         suspect = False
-        for q in range(8):
-            if oks[q] or not (mus[q] > best + 1e-14 * (1.0 + abs(mus[q]))):
+        for qc in range(8):
+            if qc & first or oks[qc] or not (mus[qc] > best + 1e-14 * (1.0 + abs(mus[qc]))):
                 continue
-            s0, s1, s2 = combos[q, 0], combos[q, 1], combos[q, 2]
+            s0, s1, s2 = combos[qc, 0], combos[qc, 1], combos[qc, 2]
             x = cp[0] if s0 > 0 else cm[0]
             y = cp[1] if s1 > 0 else cm[1]
             z = cp[2] if s2 > 0 else cm[2]
             xn = 0.0 if s0 * x > 0 else x
             yn = 0.0 if s1 * y > 0 else y
             zn = 0.0 if s2 * z > 0 else z
-            start = mus[q] + np.sqrt(2.0 * ((x - xn) ** 2 + (y - yn) ** 2 + (z - zn) ** 2))
+            start = mus[qc] + np.sqrt(2.0 * ((x - xn) ** 2 + (y - yn) ** 2 + (z - zn) ** 2))
             bound = _newton3(a, b, c, xn, yn, zn, f, start)
             if bound > best + 1e-14 * (1.0 + abs(bound)):
                 suspect = True
                 break
         if suspect:
-            for q in range(faces.shape[0]):
-                s0, s1, s2 = faces[q, 0], faces[q, 1], faces[q, 2]
+            for qf_ in range(faces.shape[0]):
+                s0, s1, s2 = faces[qf_, 0], faces[qf_, 1], faces[qf_, 2]
+                if p >= 0:
+                    # a face mirrors onto another unless both its mirrored signs are zero: the one whose first
+                    # non-zero mirrored sign is + (earlier in the order) stands for both
+                    sp = s0 if p == 0 else (s1 if p == 1 else s2)
+                    sq = s0 if q == 0 else (s1 if q == 1 else s2)
+                    if sp < 0 or (sp == 0 and sq < 0):
+                        continue
                 x = cp[0] if s0 > 0 else (cm[0] if s0 < 0 else 0.0)
                 y = cp[1] if s1 > 0 else (cm[1] if s1 < 0 else 0.0)
                 z = cp[2] if s2 > 0 else (cm[2] if s2 < 0 else 0.0)
