@@ -340,3 +340,37 @@ def test_stencil_rows_and_replaced_rows_are_the_full_stencil(dim):
         _vcycle.StencilHierarchy(K, g.cells, coarsening_levels(g.cells, g.spacing))
     with pytest.raises(ValueError, match="values for"):
         _vcycle.StencilMatrix(monotone, codes, g.size, rows=where, row_values=picked[:-1])
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("strength", [0.0, 1e-3, 1.0, 30.0])
+def test_hybrid_reports_its_upwinded_rows(dim, strength):
+    """stencil_data's count under "hybrid" is the number of rows whose drift was upwinded: every row that differs
+    from the "central" values is one of them (the Newton step skips the comparison where none is), and the rows
+    it counts are those with a drift where the central one would break the off-diagonal signs."""
+    from mkgrid import _assembly
+
+    rng = np.random.default_rng(60 + dim + int(strength))
+    g = Grid((8, 9) if dim == 2 else (6, 5, 7), dim)
+    A = _controls(rng, g.shape, dim, dominant=True)
+    drift = strength * rng.normal(size=g.shape + (dim,))
+    offs = offsets(dim)
+    hybrid, upwinded = _assembly.stencil_data(g.cells, offs, A, g.spacing, drift, "hybrid", 1e-3)
+    flags = np.zeros(g.size, dtype=np.uint8)
+    _, differ = _assembly.stencil_data(g.cells, offs, A, g.spacing, drift, "central", 1e-3, out=hybrid.copy(),
+                                       compare=True, flags=flags)
+    assert differ <= upwinded
+    if upwinded == 0:
+        assert differ == 0
+    # independently: the central stencil breaks a sign where |drift_k| / 2h_k exceeds the axis's off-diagonal
+    # magnitude left after the cross terms, -(sum_l |A_kl| / h_k h_l - A_kk / h_k^2) (the hybrid rule)
+    h = np.asarray(g.spacing)
+    C = A.reshape(-1, dim, dim)
+    off = np.abs(C) / np.multiply.outer(h, h)
+    margin = np.einsum("ikk->ik", C) / h**2 - (off.sum(axis=2) - np.einsum("ikk->ik", off))
+    breaks = (np.abs(drift.reshape(-1, dim)) / (2 * h) > margin) & (drift.reshape(-1, dim) != 0)
+    assert upwinded == int(breaks.any(axis=1).sum())
+    if strength == 0.0:
+        assert upwinded == 0
+    if strength == 30.0:
+        assert 0 < upwinded and differ > 0

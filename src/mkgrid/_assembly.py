@@ -273,12 +273,14 @@ def _pair(a, inv):
 
 @njit(cache=True, inline="always")
 def _drift(ck, plus, minus, centre, mode, two_h, h):
-    """The drift rule on one axis (``mode`` 0 upwind, 1 hybrid, 2 central): new ``plus, minus, centre``."""
+    """The drift rule on one axis (``mode`` 0 upwind, 1 hybrid, 2 central): new ``plus, minus, centre``, and 1
+    where it upwinded a drift (else 0: a zero drift gives the central values either way)."""
     half = abs(ck) / two_h
     # hybrid: central where it keeps the off-diagonal signs, upwind elsewhere
     if mode == 2 or (mode == 1 and plus + half <= 0 and minus + half <= 0):
-        return plus + ck / two_h, minus + -ck / two_h, centre + 0.0
-    return plus + (0.0 if ck >= 0.0 else ck) / h, minus + -(0.0 if ck <= 0.0 else ck) / h, centre + 2.0 * half
+        return plus + ck / two_h, minus + -ck / two_h, centre + 0.0, 0
+    upwinded = 0 if ck == 0.0 else 1
+    return plus + (0.0 if ck >= 0.0 else ck) / h, minus + -(0.0 if ck <= 0.0 else ck) / h, centre + 2.0 * half, upwinded
 
 
 @njit(cache=True, inline="always")
@@ -307,9 +309,11 @@ def _put2(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_
     diag1 = C[crow, 1, 1] / hk2[1]
     p1 = m1 = absum1 - diag1
     centre += 2.0 * diag1
+    up = 0
     if has_drift:
-        p0, m0, centre = _drift(D[row, 0], p0, m0, centre, mode, two_h[0], hs[0])
-        p1, m1, centre = _drift(D[row, 1], p1, m1, centre, mode, two_h[1], hs[1])
+        p0, m0, centre, u0 = _drift(D[row, 0], p0, m0, centre, mode, two_h[0], hs[0])
+        p1, m1, centre, u1 = _drift(D[row, 1], p1, m1, centre, mode, two_h[1], hs[1])
+        up = u0 + u1
     cp, cm = -ap, -am
     if xrow >= 0:
         centre, p0, m0 = _central_axis(X[xrow, 0, 0] / hk2[0], centre, p0, m0)
@@ -324,6 +328,7 @@ def _put2(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_
     out[base + rank[6]] = cp
     out[base + rank[7]] = cm
     out[base + rank[8]] = cm
+    return up
 
 
 @njit(cache=True, inline="always")
@@ -345,10 +350,12 @@ def _put3(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_
     diag2 = C[crow, 2, 2] / hk2[2]
     p2 = m2 = absum2 - diag2
     centre += 2.0 * diag2
+    up = 0
     if has_drift:
-        p0, m0, centre = _drift(D[row, 0], p0, m0, centre, mode, two_h[0], hs[0])
-        p1, m1, centre = _drift(D[row, 1], p1, m1, centre, mode, two_h[1], hs[1])
-        p2, m2, centre = _drift(D[row, 2], p2, m2, centre, mode, two_h[2], hs[2])
+        p0, m0, centre, u0 = _drift(D[row, 0], p0, m0, centre, mode, two_h[0], hs[0])
+        p1, m1, centre, u1 = _drift(D[row, 1], p1, m1, centre, mode, two_h[1], hs[1])
+        p2, m2, centre, u2 = _drift(D[row, 2], p2, m2, centre, mode, two_h[2], hs[2])
+        up = u0 + u1 + u2
     cp01, cm01, cp02, cm02, cp12, cm12 = -ap01, -am01, -ap02, -am02, -ap12, -am12
     if xrow >= 0:
         centre, p0, m0 = _central_axis(X[xrow, 0, 0] / hk2[0], centre, p0, m0)
@@ -376,16 +383,16 @@ def _put3(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_
     out[base + rank[16]] = cp12
     out[base + rank[17]] = cm12
     out[base + rank[18]] = cm12
+    return up
 
 
 @njit(cache=True, inline="always")
 def _put(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_h, hs, X, xrow):
     """Offset j's coefficient at vertex ``row`` (controls ``C[crow]``, drift ``D[row]``, the central correction
-    ``X[xrow]`` where ``xrow >= 0``) into ``out[base + rank[j]]``."""
+    ``X[xrow]`` where ``xrow >= 0``) into ``out[base + rank[j]]``; returns on how many axes the drift upwinded."""
     if C.shape[1] == 2:
-        _put2(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_h, hs, X, xrow)
-    else:
-        _put3(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_h, hs, X, xrow)
+        return _put2(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_h, hs, X, xrow)
+    return _put3(out, base, rank, C, crow, D, row, has_drift, mode, inv_pair, hk2, two_h, hs, X, xrow)
 
 
 @njit(cache=True, parallel=True)
@@ -531,7 +538,7 @@ def _stencil_tables(d, offs_bytes, offs_shape):
 def _stencil_row(row, outer, i, mlen, last, r, cpos, first, m, centre, controls, rows, row_controls, central,
                  drift, has_drift, mode, inv_pair, hk2, two_h, hs, shift, pin, coef, iota, vals):
     """Row ``row``'s values into ``vals`` (``m``); returns the position in ``rows`` after it (``r`` the first
-    position not before it)."""
+    position not before it) and on how many axes the row's drift upwinded."""
     n_off = cpos.shape[1]
     state = _row_state(outer, i, mlen, last)
     # the controls of the row: its own, or the ones given for the rows ``rows`` (sorted), or its own with those
@@ -543,7 +550,7 @@ def _stencil_row(row, outer, i, mlen, last, r, cpos, first, m, centre, controls,
         else:
             C, crow = row_controls, r
         r += 1
-    _put(coef, 0, iota, C, crow, drift, row, has_drift, mode, inv_pair, hk2, two_h, hs, row_controls, xrow)
+    up = _put(coef, 0, iota, C, crow, drift, row, has_drift, mode, inv_pair, hk2, two_h, hs, row_controls, xrow)
     if state == 0:
         for j in range(n_off):
             vals[cpos[0, j]] = coef[j]
@@ -559,7 +566,7 @@ def _stencil_row(row, outer, i, mlen, last, r, cpos, first, m, centre, controls,
         vals[centre] += shift
     if row == pin:
         vals[centre] *= 2.0
-    return r
+    return r, up
 
 
 @njit(cache=True, parallel=True)
@@ -580,8 +587,9 @@ def _fill_stencil(cells, cpos, first, weights, m, centre, controls, rows, row_co
         count = 0
         for i in range(mlen):
             row = line * mlen + i
-            r = _stencil_row(row, outer, i, mlen, last, r, cpos, first, m, centre, controls, rows, row_controls,
-                             central, drift, has_drift, mode, inv_pair, hk2, two_h, hs, shift, pin, coef, iota, vals)
+            r, up = _stencil_row(row, outer, i, mlen, last, r, cpos, first, m, centre, controls, rows, row_controls,
+                                 central, drift, has_drift, mode, inv_pair, hk2, two_h, hs, shift, pin, coef, iota,
+                                 vals)
             base = row * m
             if compare:
                 for a in range(m):
@@ -591,6 +599,7 @@ def _fill_stencil(cells, cpos, first, weights, m, centre, controls, rows, row_co
                             flags[row] = 1
                         break
             else:
+                count += up > 0
                 for a in range(m):
                     out[base + a] = vals[a]
         differ[line] = count
@@ -638,7 +647,9 @@ def stencil_data(cells, offs, controls, hs, drift=None, scheme="upwind", shift=0
     -------
     out : ndarray
     differ : int
-        With ``compare``, the number of rows that differ from ``out``; else 0.
+        With ``compare``, the number of rows that differ from ``out``; else the number of rows whose drift took
+        the upwind branch on some axis (every row with a drift under ``"upwind"``, none under ``"central"``):
+        where it is zero, the ``"hybrid"`` values are the ``"central"`` ones, bit for bit.
     """
     cells_a, n, (_, _, _, _, _, _, weights) = _layout(cells, offs)
     d = cells_a.size
