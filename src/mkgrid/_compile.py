@@ -4,7 +4,9 @@ numba compiles one kernel at a time, on one core, and writes each to its cache (
 module, or ``NUMBA_CACHE_DIR``); a later process loads it in milliseconds.  On a fresh install every kernel
 module is cold and its compilation takes minutes (measured 2026-12-13 on 2 cores, AMD EPYC, fresh
 ``NUMBA_CACHE_DIR``, a loaded machine: ``_vcycle`` 141 s, ``_assembly`` 90 s, ``_evaluate`` 76 s,
-``_kernels`` 41 s, ``_cellkernels`` 14 s, ``_bandlu`` 3 s, then the warm-up solves 20 s).  The modules are
+``_kernels`` 41 s, ``_cellkernels`` 14 s, ``_bandlu`` 3 s, then the warm-up solves 20 s; idle, one module at a
+time, later that day: ``_assembly`` 83 s, ``_evaluate`` 81 s, ``_kernels`` 50 s, of which the 3-D controls kernel's
+face shortcuts cost 15 and 14 s).  The modules are
 independent, so :func:`compile_cold` compiles the cold ones in separate processes, as many at once as there
 are cores, longest first; the calling process then loads them from the cache.  Nothing here changes what is
 compiled, only where: a child that fails leaves its kernels to the in-process warm-up, which compiles them as

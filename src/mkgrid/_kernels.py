@@ -258,7 +258,7 @@ def _mirror_axis(cp, cm):
     return -1, -1
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _decoupled(a, b, c, cp, cm, f, f13, tol, p, q, A, best_A, best_H):
     r"""The maximum where the mirrored axis decouples (:func:`_mirror_axis` gave ``p, q``); returns the value, or
     NaN where it does not apply.
