@@ -45,7 +45,7 @@ from ._kernels import _vertex, _vertex_2d
 #: per-vertex maxima, inlined).  numba keys a module's cache on that module's own source alone: without this line,
 #: which changes with ``_kernels.py``, an edit there alone would keep loading the old compiled code here (found
 #: 2026-12-13 with numba 0.68).  ``tests/test_compile.py`` checks that it follows the file.
-COMPILED_FROM = {"_kernels": "0fe56acd1eb5969d5fdd7313c7d967b222831117f16e20cca6c53db9d61295f6"}
+COMPILED_FROM = {"_kernels": "628ede98d3f8179fed8a0c4cd34c480fb11cc4da3fc94b66f21533ed17fda382"}
 
 __all__ = ["differences", "controls", "screen", "monotone_sum", "gauss_points", "inside", "blend", "drift",
            "monotone_rows", "single_threaded", "SERIAL_BELOW", "warm_up"]

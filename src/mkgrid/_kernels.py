@@ -42,28 +42,44 @@ def _det3(a, b, c, x, y, z):
 
 
 @njit(cache=True, inline="always")
-def _descend(mu, p, dp):
-    """One monotone Newton step from the right of the root; returns (mu, converged)."""
+def _monotone_step(mu, p, dp):
+    """One monotone Newton step from the right of the root: ``(mu - step, step)``, the step never negative."""
     step = p / dp if dp > 0 else 0.0
     if step < 0:
         step = 0.0
-    mu -= step
+    return mu - step, step
+
+
+@njit(cache=True, inline="always")
+def _descend(mu, p, dp):
+    """One monotone Newton step from the right of the root; returns (mu, converged)."""
+    mu, step = _monotone_step(mu, p, dp)
     return mu, step <= 1e-15 * (1.0 + abs(mu))
+
+
+@njit(cache=True, inline="always")
+def _det_polynomial(a, b, c, x, y, z):
+    r"""``(c2, c1, c0)``: :math:`\det(H + \mu I) = \mu^3 + c_2\mu^2 + c_1\mu + c_0` for the symmetric
+    ``H = [[a, x, y], [x, b, z], [y, z, c]]``."""
+    return a + b + c, a * b - x * x + a * c - y * y + b * c - z * z, _det3(a, b, c, x, y, z)
+
+
+@njit(cache=True, inline="always")
+def _det_step(mu, c2, c1, c0, f):
+    r"""Newton's monotone step on :math:`\det(H + \mu I) - f` (:func:`_det_polynomial`'s coefficients):
+    ``(mu, step, dp)``, ``dp`` the derivative where the step was taken."""
+    p = ((mu + c2) * mu + c1) * mu + c0 - f
+    dp = (3.0 * mu + 2.0 * c2) * mu + c1
+    mu, step = _monotone_step(mu, p, dp)
+    return mu, step, dp
 
 
 @njit(cache=True)
 def _newton3(a, b, c, x, y, z, f, mu):
     """Largest root of det(H + mu I) = f by monotone Newton from ``mu`` (right of the root)."""
-    c2 = a + b + c
-    c1 = a * b - x * x + a * c - y * y + b * c - z * z
-    c0 = _det3(a, b, c, x, y, z)
+    c2, c1, c0 = _det_polynomial(a, b, c, x, y, z)
     for _ in range(60):
-        p = ((mu + c2) * mu + c1) * mu + c0 - f
-        dp = (3.0 * mu + 2.0 * c2) * mu + c1
-        step = p / dp if dp > 0 else 0.0
-        if step < 0:
-            step = 0.0
-        mu -= step
+        mu, step, dp = _det_step(mu, c2, c1, c0, f)
         # after a step s Newton leaves about K s^2 with K = p''/(2p') > 0 (quadratic convergence): stop once that
         # is a tenth of the step test's tolerance, one evaluation of p before the step test would
         tol = 1e-15 * (1.0 + abs(mu))
@@ -76,16 +92,9 @@ def _newton3(a, b, c, x, y, z, f, mu):
 def _upper_root(a, b, c, x, y, z, f, mu):
     """An upper bound of :func:`_newton3`'s root, close to it: the same monotone iteration, stopped once a step is
     below ``1e-6`` relative (the iterates never pass the root, and the next one would be ~1e-12 from it)."""
-    c2 = a + b + c
-    c1 = a * b - x * x + a * c - y * y + b * c - z * z
-    c0 = _det3(a, b, c, x, y, z)
+    c2, c1, c0 = _det_polynomial(a, b, c, x, y, z)
     for _ in range(60):
-        p = ((mu + c2) * mu + c1) * mu + c0 - f
-        dp = (3.0 * mu + 2.0 * c2) * mu + c1
-        step = p / dp if dp > 0 else 0.0
-        if step < 0:
-            step = 0.0
-        mu -= step
+        mu, step, _ = _det_step(mu, c2, c1, c0, f)
         if step <= 1e-6 * (1.0 + abs(mu)):
             break
     return mu
