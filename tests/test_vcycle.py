@@ -250,3 +250,63 @@ def test_solve_gives_the_same_vertices_with_either_preconditioner(monkeypatch, s
     assert used and not any(used)
     assert compiled.report()["linear_solver"] == "multigrid"
     assert np.max(np.abs(compiled.vertices - plain.vertices)) < tol
+
+
+# -- the weighted restriction (the dual-cell fractions of the reflected stencil) -------------------------------------
+
+def test_boundary_weights_are_the_dual_cell_fractions():
+    w = linalg.boundary_weights((3, 4))
+    assert w[1, 1] == w[1, 2] == 1.0
+    assert w[0, 1] == w[2, 2] == w[1, 0] == w[1, 3] == 0.5
+    assert w[0, 0] == w[2, 3] == w[0, 3] == w[2, 0] == 0.25
+    w3 = linalg.boundary_weights((3, 3, 3))
+    assert w3[0, 0, 0] == 0.125 and w3[1, 0, 0] == 0.25 and w3[1, 1, 0] == 0.5 and w3[1, 1, 1] == 1.0
+    # an axis of one vertex is no boundary (a 2-D grid as a 3-D one)
+    assert np.array_equal(linalg.boundary_weights((1, 3, 4))[0], w)
+    # they sum to the number of cells: the trapezoid rule's weights in units of a cell
+    g = Grid((6, 4), 2)
+    w = linalg.boundary_weights(g.shape)
+    assert np.sum(w) == 24.0 and np.allclose(w / 24.0, g.trapezoid_weights())
+
+
+@pytest.mark.parametrize("cells", [(8, 8), (8, 4), (4, 4, 4)])
+def test_the_weights_symmetrise_the_reflected_laplacian(cells):
+    """Why the weights: the reflected (Neumann) Laplacian ``L`` is not symmetric, ``D L`` is, and so are the coarse
+    matrices ``P^T D L P`` of the weighted hierarchy (with ``P^T L P`` they are not)."""
+    g, L = _isotropic(cells, tuple((0, 1) for _ in cells))
+    D = sp.diags(linalg.boundary_weights(g.shape).reshape(-1))
+    asym = lambda M: spla.norm(M - M.T) / spla.norm(M)  # noqa: E731
+    assert asym(L) > 0.01 and asym(D @ L) < 1e-14
+    seq = linalg.coarsening_levels(g.cells, g.spacing, 2)
+    from mkgrid._vcycle import StencilHierarchy
+
+    for weighted in (True, False):
+        H = StencilHierarchy(L, g.cells, seq, weighted=weighted)
+        coarse = [asym(H.csr(k)) for k in range(1, H.levels)]
+        assert (max(coarse) < 1e-14) if weighted else (min(coarse) > 0.01)
+
+
+@pytest.mark.parametrize("smoother", ["lexicographic", "multicolour"])
+def test_the_weighted_cycle_contracts_as_a_textbook_cycle(smoother):
+    """Richardson iteration with the V-cycle on Example 1's Newton matrix at 65^2, random right-hand side: the
+    weighted cycle contracts smooth errors as a V(1,1) Gauss-Seidel cycle on a Laplacian should (0.2-0.25 a cycle).
+    Unweighted, the coarse problems over-weight the boundary: the lexicographic cycle contracts by about 0.5
+    (measured 0.48; weighted 0.20), the multicolour one, whose colour order smooths the boundary rows better, by
+    0.26 (weighted 0.23)."""
+    from mkgrid._vcycle import StencilHierarchy
+
+    g, K = _newton(1, 64)
+    b = np.random.default_rng(4).normal(size=g.size)
+    seq = linalg.coarsening_levels(g.cells, g.spacing)
+    rates = {}
+    for weighted in (True, False):
+        H = StencilHierarchy(K, g.cells, seq, smoother=smoother, weighted=weighted)
+        x, norms = np.zeros(g.size), []
+        for _ in range(10):
+            r = b - K @ x
+            norms.append(np.linalg.norm(r))
+            x += H.vcycle(r)[H.pad:H.pad + g.size]
+        rates[weighted] = (norms[9] / norms[4]) ** 0.2
+    assert rates[True] <= 0.25 and rates[True] < 0.95 * rates[False]
+    if smoother == "lexicographic":
+        assert rates[False] > 0.4
