@@ -128,3 +128,32 @@ def test_counts_of_outside_vertices_and_nonmonotone_stencils():
         got = count_nonmonotone(A, np.multiply.outer(s, s), scaled, 1e-10)
         want = int(monotone_violations(A, h=spacing).sum())
         assert got == want and 0 < want < 500
+
+
+def test_2d_extreme_corners_are_chosen_as_atan2_orders_them():
+    """The serial 2-D kernel picks a cell's extreme corners by comparing (dot, |cross|) pairs and takes atan2 of
+    those two only: on cells with nearly equal, zero, 180-degree and reflex corners and zero-length edges it gives
+    the reference's extremes of all four atan2 angles."""
+    from mkgrid import _cellkernels
+
+    rng = np.random.default_rng(12)
+    cells = []
+    square = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])  # VTK order
+    cells.append(square)
+    cells.append(square + 1e-13 * rng.standard_normal((4, 2)))  # four corners within rounding of 90 degrees
+    cells.append(np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [0.0, 1.0]]))  # a 180-degree corner
+    cells.append(np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 0.0]]))  # a zero-length edge
+    cells.append(np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]]))  # flat: corners of 0 and 180 degrees
+    cells.append(np.array([[0.0, 0.0], [1.0, 0.0], [0.2, 0.2], [0.0, 1.0]]))  # a reflex (inverted) corner
+    cells.append(np.array([[0.0, 0.0], [1.0, 1e-9], [2.0, 0.0], [1.0, 1.0]]))  # nearly 180 degrees
+    cells.append(square[[1, 0, 3, 2]])  # mirrored: every corner inverted
+    cells += [square + 0.45 * rng.uniform(-1, 1, (4, 2)) for _ in range(200)]
+    for orientation in (1.0, -1.0):
+        for P in cells:
+            v = np.empty((2, 2, 2))
+            v[0, 0], v[1, 0], v[1, 1], v[0, 1] = P  # corners (i, j) of the VTK order
+            tmin, tmax, inverted, _ = _cellkernels._quality_serial_2d(v, orientation)
+            ref = quality._box_kernel(P[None], orientation)
+            assert tmin[0, 0] == pytest.approx(ref[0][0], abs=1e-9)
+            assert tmax[0, 0] == pytest.approx(ref[1][0], abs=1e-9)
+            assert bool(inverted[0, 0]) == bool(ref[2][0])

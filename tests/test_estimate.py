@@ -78,3 +78,23 @@ def test_interpolated_map_is_exact_for_cubic_displacements():
         assert np.abs(got - (fine_ref + disp(fine_ref))).max() < tol
     # identical maps give a zero estimate
     assert estimate_error(Grid(16, d).points, ref).error == pytest.approx(0.0, abs=1e-15)
+
+
+def test_compiled_cubic_refinement_equals_the_numpy_reference():
+    """``_refine_one_sided`` (compiled where numba is installed) against its NumPy reference, bit for bit, 2-D and
+    3-D vector fields and fewer axes than dimensions; both reproduce a cubic exactly (4-point cubic interpolation,
+    one-sided at the ends, is exact for cubics)."""
+    pytest.importorskip("numba")
+    from mkgrid.solvers.estimate import _refine_one_sided, _refine_one_sided_numpy
+
+    rng = np.random.default_rng(8)
+    for shape, axes in (((5, 7, 2), 2), ((4, 6, 5, 3), 3), ((9, 4, 3), 1), ((4, 4, 2), 2)):
+        w = rng.standard_normal(shape)
+        got = _refine_one_sided(w, axes)
+        assert np.array_equal(got, _refine_one_sided_numpy(w, axes))
+        assert got.shape == tuple(2 * s - 1 if k < axes else s for k, s in enumerate(shape))
+    x = np.linspace(0.0, 1.0, 6)
+    fine = np.linspace(0.0, 1.0, 11)
+    cubic = lambda t: 2 * t**3 - t**2 + 0.5 * t - 3  # noqa: E731
+    w = cubic(x)[:, None] * np.ones((1, 5))
+    np.testing.assert_allclose(_refine_one_sided(w, 1)[:, 2], cubic(fine), rtol=0, atol=1e-14)

@@ -226,17 +226,27 @@ class Grid:
         return np.broadcast_to(on.reshape(shape), self.shape)
 
     def quadratic(self) -> np.ndarray:
-        r"""The identity potential :math:`\tfrac12|x|^2` at the vertices."""
-        return 0.5 * np.sum(self.points**2, axis=-1)
+        r"""The identity potential :math:`\tfrac12|x|^2` at the vertices (read-only, computed once per grid)."""
+        return self._quadratic
+
+    @cached_property
+    def _quadratic(self) -> np.ndarray:
+        # cached: every result and every frame of mkgrid.follow reads it (0.1 ms at 65^2 vertices)
+        return _frozen(0.5 * np.sum(self.points**2, axis=-1))
 
     def trapezoid_weights(self) -> np.ndarray:
-        """Trapezoid-rule weights of the vertices, normalised to sum to one (a mean over the box)."""
+        """Trapezoid-rule weights of the vertices, normalised to sum to one (a mean over the box; read-only,
+        computed once per grid)."""
+        return self._trapezoid
+
+    @cached_property
+    def _trapezoid(self) -> np.ndarray:
         w = None
         for c in self.cells:
             w1 = np.full(c + 1, 1.0 / c)
             w1[[0, -1]] *= 0.5
             w = w1 if w is None else np.multiply.outer(w, w1)
-        return w
+        return _frozen(w)
 
     def contains(self, points: np.ndarray, tol: float = 0.0) -> np.ndarray:
         """Boolean mask of the points (shape ``(..., d)``) in the closed box, ``tol`` relative to each side."""

@@ -446,13 +446,12 @@ def _nonmonotone_points(controls: np.ndarray, grid: Grid) -> int:
     if not available("numba"):
         return int(monotone_violations(controls, h=grid.spacing).sum())
     from .._cellkernels import count_nonmonotone
-    from ..grid import axis_scales
+    from .problem import _grid_constants  # the axis scales of monotone_violations, cached per grid
 
-    s = axis_scales(grid.spacing)
-    scaled = not np.allclose(s, 1.0, rtol=0, atol=1e-15)
+    c = _grid_constants(grid)
     d = grid.dim
-    return int(count_nonmonotone(np.ascontiguousarray(controls, dtype=float).reshape(-1, d, d),
-                                 np.multiply.outer(s, s), scaled, 1e-10))
+    return int(count_nonmonotone(np.ascontiguousarray(controls, dtype=float).reshape(-1, d, d), c.scale2,
+                                 c.scaled, 1e-10))
 
 
 def _quality(vertices: np.ndarray):

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._optional import available
 from ..grid import Grid
 
 __all__ = ["ErrorEstimate", "estimate_error"]
@@ -65,9 +66,19 @@ def _grid(shape_or_grid, d: int) -> Grid:
 
 def _refine_one_sided(w: np.ndarray, axes: int | None = None) -> np.ndarray:
     """4-point cubic interpolation to the midpoints, one-sided in the first and last interval (no reflection),
-    along the first ``axes`` axes (default all)."""
+    along the first ``axes`` axes (default all); compiled where numba is installed
+    (:func:`mkgrid._cellkernels.refine_one_sided`, equal bit for bit), this the reference."""
+    axes = w.ndim if axes is None else axes
+    if available("numba") and all(w.shape[k] >= 4 for k in range(axes)):
+        from .._cellkernels import refine_one_sided
+
+        return refine_one_sided(w, axes)
+    return _refine_one_sided_numpy(w, axes)
+
+
+def _refine_one_sided_numpy(w: np.ndarray, axes: int) -> np.ndarray:
     out = w
-    for axis in range(w.ndim if axes is None else axes):
+    for axis in range(axes):
         a = np.moveaxis(out, axis, 0)
         n = a.shape[0]
         mid = np.empty((n - 1,) + a.shape[1:])
