@@ -11,10 +11,7 @@ For the first Newton matrix (identity map, ``drift=True``, the multigrid shift 1
 
 The table gives the set-up time, the time of one V-cycle, the BiCGSTAB iterations and the time of one solve to rtol
 1e-8 (the Newton right-hand side ``mean(mu) - mu``, set-up excluded), each the best of ``--repeats``; the solve
-speed-up is old against new.  A line per case compares the finest restriction weighted by the dual-cell fractions
-(``StencilHierarchy(weighted=True)``, the default, in both columns above) with plain ``P^T``: BiCGSTAB iterations to
-1e-8 and the contraction of Richardson iteration with the cycle.  Run with ``python benchmarks/vcycle.py``
-(``--quick``: only 257^2 and 41^3).
+speed-up is old against new.  Run with ``python benchmarks/vcycle.py`` (``--quick``: only 257^2 and 41^3).
 
 Timings on a machine whose other cores are busy mean little for the parallel columns: a parallel loop then waits
 for a descheduled thread (measured 10-50x slower); run it on an idle machine.
@@ -109,27 +106,7 @@ def case(number: int, n: int, repeats: int) -> dict:
             y_old, y_new = M_old @ b, H.preconditioner() @ b
             row["diff"] = float(np.max(np.abs(y_new - y_old)) / np.max(np.abs(y_old)))
     row["matvec"] = best(lambda: K @ b, repeats)
-    # the finest restriction weighted by the dual-cell fractions (the default) against plain P^T: BiCGSTAB iterations
-    # to 1e-8 and the contraction of Richardson iteration with the cycle (multicolour and lexicographic)
-    for name, kw in {"mc": {}, "lex": {"smoother": "lexicographic"}}.items():
-        for weighted in (True, False):
-            H = StencilHierarchy(K, cells, sequence, weighted=weighted, **kw)
-            key = f"{name}_{'w' if weighted else 'u'}"
-            row[f"its_{key}"] = H.bicgstab(K, b, rtol=RTOL, maxiter=500)[1]
-            row[f"rate_{key}"] = contraction(H, K, b)
     return row
-
-
-def contraction(H, K, b, cycles: int = 10) -> float:
-    """The mean contraction of the residual over the last half of ``cycles`` Richardson iterations with ``H``'s
-    V-cycle from zero."""
-    x, norms = np.zeros(b.size), []
-    for _ in range(cycles):
-        r = b - K @ x
-        norms.append(float(np.linalg.norm(r)))
-        x += H.vcycle(r)[H.pad:H.pad + b.size]
-    half = cycles // 2
-    return (norms[-1] / norms[half - 1]) ** (1.0 / (cycles - half))
 
 
 def main(argv=None):
@@ -157,14 +134,9 @@ def main(argv=None):
               f"{_ms(r['solve_new'], 6)} | {r['solve_old'] / r['solve_new']:>4.1f}", flush=True)
         print(f"{'':>15}   matvec {_ms(r['matvec'], 1)} ms; relres old {r['res_old']:.1e} lex {r['res_lex']:.1e} "
               f"new {r['res_new']:.1e}; max|M_lex b - M_old b| / max|M_old b| = {r['diff']:.1e}", flush=True)
-        print(f"{'':>15}   weighted restriction (unweighted): its to 1e-8 new {r['its_mc_w']} ({r['its_mc_u']}), "
-              f"lex {r['its_lex_w']} ({r['its_lex_u']}); contraction a cycle new {r['rate_mc_w']:.2f} "
-              f"({r['rate_mc_u']:.2f}), lex {r['rate_lex_w']:.2f} ({r['rate_lex_u']:.2f})", flush=True)
     print("# best of", args.repeats, "(set-up: of 3); old = SciPy's Galerkin products + the compiled CSR cycle + "
           "SciPy's bicgstab; new = compiled Galerkin products + the multicolour cycle (all threads) + the compiled "
-          "bicgstab; lex = new with the lexicographic smoother; 1 thr = new on one thread; x = old / new; weighted "
-          "restriction: the finest residuals restricted with P^T D (D the dual-cell fractions, the default), in "
-          "brackets with P^T, both StencilHierarchy; contraction: Richardson iteration with the cycle, cycles 5-10")
+          "bicgstab; lex = new with the lexicographic smoother; 1 thr = new on one thread; x = old / new")
 
 
 def _ms(t: float, width: int = 9) -> str:

@@ -11,7 +11,7 @@ import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from mkgrid.linalg import DirectSolver, MultigridSolver, _restriction, boundary_weights, coarsening_levels, prolongation
+from mkgrid.linalg import DirectSolver, MultigridSolver, _restriction, coarsening_levels, prolongation
 
 pytest.importorskip("numba")
 import mkgrid._vcycle as V  # noqa: E402
@@ -45,16 +45,12 @@ def test_the_finest_level_is_the_matrix(case):
     assert np.array_equal(C.data, K0.data)
 
 
-@pytest.mark.parametrize("weighted", [True, False])
-def test_galerkin_products_equal_scipys(case, weighted):
-    """Each coarse level is SciPy's ``P.T @ A @ P`` of the level above (the first, weighted: ``P.T @ D @ A @ P``
-    with ``D`` the dual-cell fractions): the same CSR structure, values to rounding."""
-    g, K, _, _ = case
-    H = V.StencilHierarchy(K, g.cells, _sequence(g), weighted=weighted)
+def test_galerkin_products_equal_scipys(case):
+    """Each coarse level is SciPy's ``P.T @ A @ P`` of the level above: the same CSR structure, values to rounding."""
+    g, K, H, _ = case
     for k, (coarse, axes) in enumerate(_sequence(g)):
         A = H.csr(k)
-        D = sp.diags(boundary_weights(H._shapes[k]).reshape(-1)) if weighted and k == 0 else sp.identity(A.shape[0])
-        ref = (prolongation(coarse, axes=axes).T @ (D @ A) @ prolongation(coarse, axes=axes)).tocsr()
+        ref = (prolongation(coarse, axes=axes).T @ A @ prolongation(coarse, axes=axes)).tocsr()
         ref.sort_indices()
         C = H.csr(k + 1)
         assert np.array_equal(C.indptr, ref.indptr) and np.array_equal(C.indices, ref.indices)
@@ -101,10 +97,10 @@ def test_transfers_equal_the_csr_products_bit_for_bit(case):
         nf, nc, pc = H._sizes[k], H._sizes[k + 1], int(T[k + 1, V._LPAD])
         rng = np.random.default_rng(k)
         r, e = rng.normal(size=nf), rng.normal(size=nc)
-        for par, wt in ((False, False), (True, False), (False, True), (True, True)):
+        for par in (False, True):
             bc = np.empty(nc)
-            (V.restrict_par if par else V.restrict_seq)(r, *f, *h, bc, *c, wt)
-            assert np.array_equal(bc, _restriction(coarse, axes, wt) @ r)
+            (V.restrict_par if par else V.restrict_seq)(r, *f, *h, bc, *c)
+            assert np.array_equal(bc, _restriction(coarse, axes) @ r)
             x0 = rng.normal(size=nf)
             pf = int(T[k, V._LPAD])
             x, ep = np.zeros(nf + 2 * pf), np.zeros(nc + 2 * pc)
@@ -166,9 +162,7 @@ def test_fused_level_steps_equal_the_separate_kernels(case):
         x1, r1, bc1 = np.zeros(n + 2 * pad), np.empty(n), np.empty(nc)
         V.mc_sweep_seq(A, off, m, c, var, x1, bk, pad, *f, 0)
         V.stencil_residual_rows(A, off, m, var, f[1], f[2], x1, bk, r1, pad, 0, n)
-        wt = bool(T[k, V._LWT])
-        assert wt == (k == 0)  # weighted (the default) on the finest level only
-        V.restrict_seq(r1, *f, *h, bc1, *cs, wt)
+        V.restrict_seq(r1, *f, *h, bc1, *cs)
         # up, separately
         e = np.zeros(nc + 2 * pc)
         e[pc:pc + nc] = e0
@@ -178,7 +172,7 @@ def test_fused_level_steps_equal_the_separate_kernels(case):
         V.mc_sweep_seq(A, off, m, c, var, y1, bk, pad, *f, 1)
         for down, up in ((V.mc_down_seq, V.mc_up_seq), (V.mc_down_par, V.mc_up_par)):
             x2, r2, bc2 = np.zeros(n + 2 * pad), np.empty(n), np.empty(nc)
-            down(A, off, m, c, var, x2, bk, r2, pad, *f, *h, bc2, *cs, wt)
+            down(A, off, m, c, var, x2, bk, r2, pad, *f, *h, bc2, *cs)
             assert np.array_equal(x1, x2) and np.array_equal(r1, r2) and np.array_equal(bc1, bc2)
             y2 = np.zeros(n + 2 * pad)
             y2[pad:pad + n] = x0
@@ -196,8 +190,7 @@ def test_lexicographic_cycle_is_pyamgs_bit_for_bit(case):
     levels = []
     for k, (coarse, axes) in enumerate(_sequence(g)):
         lvl = MultilevelSolver.Level()
-        lvl.A, lvl.P = (K if k == 0 else H.csr(k)), prolongation(coarse, axes=axes)
-        lvl.R = _restriction(coarse, axes, k == 0)  # the finest residuals weighted, as the hierarchy's default
+        lvl.A, lvl.P, lvl.R = (K if k == 0 else H.csr(k)), prolongation(coarse, axes=axes), _restriction(coarse, axes)
         levels.append(lvl)
     last = MultilevelSolver.Level()
     last.A = H.csr(H.levels - 1)

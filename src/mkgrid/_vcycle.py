@@ -424,15 +424,8 @@ _PJIT = {**_JIT, "parallel": True}
 
 # Columns of the level table of the stencil hierarchy (one row per level, the coarsest last).
 (_LN, _LM, _LC, _LPAD, _LVST, _LOST, _LS0, _LS1, _LS2, _LH0, _LH1, _LH2, _LXST, _LBST, _LRST, _LPAR,
- _LVAR, _LWT) = range(18)
-_LCOLS = 18
-
-
-@njit(cache=True, inline="always")
-def _face(f, n, wt):
-    """The boundary weight of fine coordinate ``f`` on an axis of ``n`` vertices: 1/2 at its two ends where ``wt``
-    (the dual-cell fraction, :func:`mkgrid.linalg.boundary_weights`), else 1."""
-    return 0.5 if (wt and n > 1 and (f == 0 or f == n - 1)) else 1.0
+ _LVAR) = range(17)
+_LCOLS = 17
 
 
 @njit(cache=True, inline="always")
@@ -567,11 +560,10 @@ def _contract(src, dst, outer, width, inner, cw, halved):
 
 
 @njit(**_PJIT)
-def galerkin(fvals, fm, fcodes, fshape, halved, cshape, cvals, wt):
+def galerkin(fvals, fm, fcodes, fshape, halved, cshape, cvals):
     r"""The Galerkin product :math:`P^T A P` of a stencil-format matrix for the multilinear prolongation ``P`` that
     halves the axes flagged in ``halved`` (the others kept), written to ``cvals`` in the stencil format with the full
-    window of coarse codes; where ``wt``, :math:`P^T D A P` with ``D`` the fine vertices' dual-cell fractions (the
-    restriction of :func:`restrict_par` with ``wt``: see :class:`StencilHierarchy`).
+    window of coarse codes.
 
     Why not two sparse products: for these ``P`` the product is a fixed tensor contraction.  Per coarse row, the
     rows of ``A`` under the row's restriction weights are summed into a dense window of fine displacements
@@ -602,17 +594,17 @@ def galerkin(fvals, fm, fcodes, fshape, halved, cshape, cvals, wt):
                 fx = 2 * X + ex if h0 else X
                 if fx < 0 or fx >= f0:
                     continue
-                wx = (0.5 if ex != 0 else 1.0) * _face(fx, f0, wt)
+                wx = 0.5 if ex != 0 else 1.0
                 for ey in range(-h1, h1 + 1):
                     fy = 2 * Y + ey if h1 else Y
                     if fy < 0 or fy >= f1:
                         continue
-                    wy = wx * ((0.5 if ey != 0 else 1.0) * _face(fy, f1, wt))
+                    wy = wx * (0.5 if ey != 0 else 1.0)
                     for ez in range(-h2, h2 + 1):
                         fz = 2 * Z + ez if h2 else Z
                         if fz < 0 or fz >= f2:
                             continue
-                        w = wy * ((0.5 if ez != 0 else 1.0) * _face(fz, f2, wt))
+                        w = wy * (0.5 if ez != 0 else 1.0)
                         r = ((fx * f1 + fy) * f2 + fz) * fm
                         shift = (ex * w1 + ey) * w2 + ez
                         for k in range(fm):
@@ -852,9 +844,8 @@ def stencil_residual_par(vals, off, m, var, n1, n2, x, b, r, pad):
 
 
 @njit(**_JIT)
-def _restrict_line(r, f0, f1, f2, h0, h1, h2, bc, c1, c2, XY, wt):
-    """``bc = R r`` on coarse line ``XY``: the rows of ``R = P^T`` (``wt``: ``P^T D``, ``D`` the fine vertices'
-    dual-cell fractions) matrix-free, summed in CSR's column order."""
+def _restrict_line(r, f0, f1, f2, h0, h1, h2, bc, c1, c2, XY):
+    """``bc = R r`` on coarse line ``XY``: the rows of ``R = P^T`` matrix-free, summed in CSR's column order."""
     X, Y = XY // c1, XY % c1
     fx0, fx1 = (2 * X - (X > 0), 2 * X + (2 * X + 1 < f0)) if h0 else (X, X)
     fy0, fy1 = (2 * Y - (Y > 0), 2 * Y + (2 * Y + 1 < f1)) if h1 else (Y, Y)
@@ -862,29 +853,28 @@ def _restrict_line(r, f0, f1, f2, h0, h1, h2, bc, c1, c2, XY, wt):
         fz0, fz1 = (2 * Z - (Z > 0), 2 * Z + (2 * Z + 1 < f2)) if h2 else (Z, Z)
         s = 0.0
         for fx in range(fx0, fx1 + 1):
-            wx = (0.5 if (h0 and fx != 2 * X) else 1.0) * _face(fx, f0, wt)
+            wx = 0.5 if (h0 and fx != 2 * X) else 1.0
             for fy in range(fy0, fy1 + 1):
-                wy = wx * ((0.5 if (h1 and fy != 2 * Y) else 1.0) * _face(fy, f1, wt))
+                wy = wx * (0.5 if (h1 and fy != 2 * Y) else 1.0)
                 q = (fx * f1 + fy) * f2
                 for fz in range(fz0, fz1 + 1):
-                    w = wy * ((0.5 if (h2 and fz != 2 * Z) else 1.0) * _face(fz, f2, wt))
+                    w = wy * (0.5 if (h2 and fz != 2 * Z) else 1.0)
                     s += w * r[q + fz]
         bc[XY * c2 + Z] = s
 
 
 @njit(**_PJIT)
-def restrict_par(r, f0, f1, f2, h0, h1, h2, bc, c0, c1, c2, wt):
-    """``bc = P^T r`` (``wt``: ``P^T D r``), parallel over coarse grid lines (equal to the CSR product with
-    ``R = P.T`` or ``P.T D``, bit for bit)."""
+def restrict_par(r, f0, f1, f2, h0, h1, h2, bc, c0, c1, c2):
+    """``bc = P^T r``, parallel over coarse grid lines (equal to the CSR product with ``R = P.T``, bit for bit)."""
     for XY in prange(c0 * c1):
-        _restrict_line(r, f0, f1, f2, h0, h1, h2, bc, c1, c2, XY, wt)
+        _restrict_line(r, f0, f1, f2, h0, h1, h2, bc, c1, c2, XY)
 
 
 @njit(**_JIT)
-def restrict_seq(r, f0, f1, f2, h0, h1, h2, bc, c0, c1, c2, wt):
+def restrict_seq(r, f0, f1, f2, h0, h1, h2, bc, c0, c1, c2):
     """:func:`restrict_par` on one thread."""
     for XY in range(c0 * c1):
-        _restrict_line(r, f0, f1, f2, h0, h1, h2, bc, c1, c2, XY, wt)
+        _restrict_line(r, f0, f1, f2, h0, h1, h2, bc, c1, c2, XY)
 
 
 @njit(cache=True, inline="always")
@@ -946,55 +936,54 @@ def _outer_halved(n0, h0, h1):
 
 
 @njit(**_JIT)
-def _restrict_outer(r, f0, f1, f2, h0, h1, h2, bc, c0, c1, c2, U, wt):
+def _restrict_outer(r, f0, f1, f2, h0, h1, h2, bc, c0, c1, c2, U):
     """The restriction onto the coarse lines of coarse outer element ``U``."""
     if c0 > 1:
         for XY in range(U * c1, (U + 1) * c1):
-            _restrict_line(r, f0, f1, f2, h0, h1, h2, bc, c1, c2, XY, wt)
+            _restrict_line(r, f0, f1, f2, h0, h1, h2, bc, c1, c2, XY)
     else:
-        _restrict_line(r, f0, f1, f2, h0, h1, h2, bc, c1, c2, U, wt)
+        _restrict_line(r, f0, f1, f2, h0, h1, h2, bc, c1, c2, U)
 
 
 @njit(**_JIT)
-def _down_odd(vals, off, m, c, var, x, b, r, pad, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2, u, sout, nmid, smid, nin,
-              wt):
+def _down_odd(vals, off, m, c, var, x, b, r, pad, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2, u, sout, nmid, smid, nin):
     _mc_slab(vals, off, m, c, var, x, b, pad, n1, n2, u * sout, nmid, smid, nin, 0)
     stencil_residual_rows(vals, off, m, var, n1, n2, x, b, r, pad, u * sout, (u + 1) * sout)
     if not _outer_halved(n0, h0, h1):
-        _restrict_outer(r, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2, u, wt)
+        _restrict_outer(r, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2, u)
 
 
 @njit(**_JIT)
-def _down_even(vals, off, m, var, x, b, r, pad, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2, u, sout, wt):
+def _down_even(vals, off, m, var, x, b, r, pad, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2, u, sout):
     stencil_residual_rows(vals, off, m, var, n1, n2, x, b, r, pad, u * sout, (u + 1) * sout)
-    _restrict_outer(r, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2, u // 2 if _outer_halved(n0, h0, h1) else u, wt)
+    _restrict_outer(r, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2, u // 2 if _outer_halved(n0, h0, h1) else u)
 
 
 @njit(**_PJIT)
-def mc_down_par(vals, off, m, c, var, x, b, r, pad, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2, wt):
+def mc_down_par(vals, off, m, c, var, x, b, r, pad, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2):
     """Pre-smooth ``A x = b`` from ``x = 0`` (multicolour, forward; ``x`` must be zero), ``r = b - A x`` and
-    ``bc = R r`` (``R = P^T D`` where ``wt``, see :func:`restrict_par`), parallel over planes."""
+    ``bc = R r``, parallel over planes."""
     nout, sout, nmid, smid, nin = _outer(n0, n1, n2)
     for u in prange((nout + 1) // 2):
         _mc_slab(vals, off, m, c, var, x, b, pad, n1, n2, 2 * u * sout, nmid, smid, nin, 0)
     for u in prange(nout // 2):
         _down_odd(vals, off, m, c, var, x, b, r, pad, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2, 2 * u + 1, sout, nmid,
-                  smid, nin, wt)
+                  smid, nin)
     for u in prange((nout + 1) // 2):
-        _down_even(vals, off, m, var, x, b, r, pad, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2, 2 * u, sout, wt)
+        _down_even(vals, off, m, var, x, b, r, pad, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2, 2 * u, sout)
 
 
 @njit(**_JIT)
-def mc_down_seq(vals, off, m, c, var, x, b, r, pad, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2, wt):
+def mc_down_seq(vals, off, m, c, var, x, b, r, pad, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2):
     """:func:`mc_down_par` on one thread."""
     nout, sout, nmid, smid, nin = _outer(n0, n1, n2)
     for u in range((nout + 1) // 2):
         _mc_slab(vals, off, m, c, var, x, b, pad, n1, n2, 2 * u * sout, nmid, smid, nin, 0)
     for u in range(nout // 2):
         _down_odd(vals, off, m, c, var, x, b, r, pad, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2, 2 * u + 1, sout, nmid,
-                  smid, nin, wt)
+                  smid, nin)
     for u in range((nout + 1) // 2):
-        _down_even(vals, off, m, var, x, b, r, pad, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2, 2 * u, sout, wt)
+        _down_even(vals, off, m, var, x, b, r, pad, n0, n1, n2, h0, h1, h2, bc, c0, c1, c2, 2 * u, sout)
 
 
 @njit(**_JIT)
@@ -1086,8 +1075,7 @@ def stencil_vcycle(b, out, vals, ints, table, lu_ints, lu_reals, lu_table, work,
         if kind == 0:
             x[:] = 0.0
             args = (A, off, m, T[k, _LC], T[k, _LVAR], x, bk, r, pad, T[k, _LS0], T[k, _LS1], T[k, _LS2],
-                    T[k, _LH0], T[k, _LH1], T[k, _LH2], bc, T[k + 1, _LS0], T[k + 1, _LS1], T[k + 1, _LS2],
-                    T[k, _LWT] != 0)
+                    T[k, _LH0], T[k, _LH1], T[k, _LH2], bc, T[k + 1, _LS0], T[k + 1, _LS1], T[k + 1, _LS2])
             if par:
                 mc_down_par(*args)
             else:
@@ -1095,7 +1083,7 @@ def stencil_vcycle(b, out, vals, ints, table, lu_ints, lu_reals, lu_table, work,
             continue
         _st_down(A, off, m, T[k, _LC], T[k, _LVAR], x, bk, r, pad, T[k, _LS0], T[k, _LS1], T[k, _LS2], kind, par)
         args = (r, T[k, _LS0], T[k, _LS1], T[k, _LS2], T[k, _LH0], T[k, _LH1], T[k, _LH2], bc,
-                T[k + 1, _LS0], T[k + 1, _LS1], T[k + 1, _LS2], T[k, _LWT] != 0)
+                T[k + 1, _LS0], T[k + 1, _LS1], T[k + 1, _LS2])
         if par:
             restrict_par(*args)
         else:
@@ -1576,10 +1564,6 @@ class StencilHierarchy:
         The hierarchy of the same grid this one replaces: its memory is reused where nothing refers to it any more
         (first touching fresh memory costs 20-50 ms per 75 MB here; see :func:`krylov_workspace`).  It may not be
         applied afterwards.
-    weighted : bool
-        Restrict the finest level's residuals with :math:`R_0 = P^T D` and take :math:`P^T D A P` as the first
-        coarse matrix, ``D`` the vertices' dual-cell fractions (:func:`mkgrid.linalg.boundary_weights`; the
-        default), rather than :math:`P^T` and :math:`P^T A P`: see the notes.
 
     Raises
     ------
@@ -1594,23 +1578,10 @@ class StencilHierarchy:
     solved with SuperLU's factors as in :class:`CompiledVCycle`.  Set-up costs one pass over ``A`` to convert it and
     a few hundred flops per coarse row: 7x less than SciPy's two sparse products per level (measured at 257^2 and
     41^3, ``benchmarks/vcycle.py``).
-
-    Why ``weighted``: mkgrid's matrices reflect the stencil at the boundary (the Neumann condition), which doubles a
-    boundary row's couplings inward, so a boundary row is its dual cell's equation at twice (a corner's at four, in
-    3-D eight times) the weight of an interior one.  :math:`D A` is the variational form, symmetric where the
-    operator is (the Laplacian's), and Galerkin coarsening of it with :math:`R = P^T` is the textbook cycle; with
-    :math:`A` itself the coarse problems over-weight the boundary residuals and the cycle corrects smooth errors
-    poorly.  Measured 2026-12-13 on the first Newton matrices (identity map) of Example 1 at :math:`65^2` to
-    :math:`1025^2` and Examples 4 and 6 at :math:`41^3` and :math:`81^3`, the contraction of Richardson iteration with
-    the V-cycle: lexicographic 0.47-0.67 -> 0.20-0.28, multicolour 0.29-0.35 -> 0.24-0.28; BiCGSTAB iterations of
-    the multicolour cycle to the Newton steps' tolerances 3e-2 / 4e-3 / 1e-4 / 1e-8: 2 / 2 / 3 / 5 -> 1 / 2 / 2 / 4
-    in 2-D, and in 3-D one fewer at 3e-2 or 1e-4 (tests/test_vcycle.py checks the contraction).  The smoother is
-    unchanged (Gauss-Seidel on :math:`D A`, :math:`D b` is Gauss-Seidel on :math:`A`, :math:`b`; the weights are
-    powers of two, the rows scale exactly): only the coarse levels and the restriction from the finest differ.
     """
 
     def __init__(self, A, cells, sequence, smoother: str = "multicolour", parallel: bool | None = None,
-                 recycle: StencilHierarchy | None = None, weighted: bool = True):
+                 recycle: StencilHierarchy | None = None):
         if smoother not in ("multicolour", "lexicographic"):
             raise ValueError(f"smoother must be 'multicolour' or 'lexicographic', got {smoother!r}")
         cells = tuple(int(c) for c in cells)
@@ -1681,7 +1652,6 @@ class StencilHierarchy:
             table[k, _LS0:_LS2 + 1] = shapes[k]
             table[k, _LH0:_LH2 + 1] = halved[k]
             table[k, _LPAR] = par and sizes[k] >= PARALLEL_MIN_ROWS
-            table[k, _LWT] = k == 0 and bool(weighted)
             full = np.array_equal(level_codes[k], _codes_for(shapes[k]))
             table[k, _LVAR] = (_V9 if ms[k] == 9 else _V27 if ms[k] == 27 else _VGEN) if full else _VGEN
             if k > 0:  # the finest x is the caller's (padded) output, its b the caller's input
@@ -1706,8 +1676,7 @@ class StencilHierarchy:
         for k in range(len(sizes) - 1):
             _call(par and sizes[k + 1] >= PARALLEL_MIN_ROWS, galerkin, self._vals[vst[k]:vst[k + 1]], self._ms[k],
                   self._codes[k], np.array(shapes[k], dtype=np.int64), self._halved[k],
-                  np.array(shapes[k + 1], dtype=np.int64), self._vals[vst[k + 1]:vst[k + 2]],
-                  bool(self._table[k, _LWT]))
+                  np.array(shapes[k + 1], dtype=np.int64), self._vals[vst[k + 1]:vst[k + 2]])
         Ac = sp.csc_matrix(self.csr(len(sizes) - 1))
         if np.any(np.diff(Ac.indptr) == 0):
             raise ValueError("the coarsest matrix has an empty column")

@@ -210,34 +210,9 @@ def prolongation(coarse, dim: int | None = None, axes=None) -> sp.csr_matrix:
 
 
 @lru_cache(maxsize=32)
-def _restriction(coarse, axes, weighted: bool = False) -> sp.csr_matrix:
-    """``prolongation(coarse, axes=axes).T`` as CSR, cached with it (the transpose costs a pass over ``P``); where
-    ``weighted``, times :math:`D` = ``diag(boundary_weights(fine shape))`` on the right (:class:`MultigridSolver`)."""
-    R = prolongation(coarse, axes=axes).T.tocsr()
-    if not weighted:
-        return R
-    fine = tuple(2 * int(c) + 1 if k in axes else int(c) + 1 for k, c in enumerate(coarse))
-    R = R.copy()
-    R.data *= boundary_weights(fine).reshape(-1)[R.indices]  # P^T's own order of entries (it fixes the rounding)
-    return R
-
-
-def boundary_weights(shape) -> np.ndarray:
-    r"""The dual-cell fraction of each vertex of a grid of ``shape`` vertices: :math:`\tfrac12` for every axis (of
-    more than one vertex) at whose end it lies, so 1 inside, 1/2 on a face, 1/4 on an edge, 1/8 at a corner.
-
-    :math:`D A` with ``D = diag(boundary_weights)`` is the variational (dual-cell integrated) form of a stencil
-    reflected at the boundary, :math:`A`'s boundary rows counting their inward couplings twice per reflected axis;
-    the multigrid solver restricts with :math:`P^T D` (:class:`mkgrid._vcycle.StencilHierarchy`, ``weighted``).
-    """
-    w = np.ones(tuple(int(s) for s in shape))
-    for k, n in enumerate(w.shape):
-        if n > 1:
-            ends = [slice(None)] * w.ndim
-            for i in (0, n - 1):
-                ends[k] = i
-                w[tuple(ends)] *= 0.5
-    return w
+def _restriction(coarse, axes) -> sp.csr_matrix:
+    """``prolongation(coarse, axes=axes).T`` as CSR, cached with it (the transpose costs a pass over ``P``)."""
+    return prolongation(coarse, axes=axes).T.tocsr()
 
 
 def coarsening_levels(cells, spacing, coarsest: int = 4) -> list[tuple[tuple[int, ...], tuple[int, ...]]]:
@@ -291,10 +266,6 @@ class MultigridSolver:
         (the reference, and what runs without numba anyway).
     parallel : bool, optional
         Run the compiled kernels of the large levels on all of numba's threads (default: where there are several).
-    weighted : bool
-        Restrict the finest residuals with :math:`P^T D` and coarsen :math:`D A`, ``D`` the dual-cell fractions
-        (:func:`boundary_weights`): the variational form of mkgrid's reflected stencils (default; ``False``: plain
-        :math:`P^T`, the cycle before 2026-12-13).  See :class:`mkgrid._vcycle.StencilHierarchy`.
 
     Notes
     -----
@@ -323,7 +294,6 @@ class MultigridSolver:
     reuse: bool = True
     smoother: str = "multicolour"
     parallel: bool | None = None
-    weighted: bool = True
     name: str = "multigrid"
     stats: SolverStats = field(default_factory=SolverStats)
     _preconditioner: object = field(default=None, repr=False)
@@ -357,9 +327,8 @@ class MultigridSolver:
         _, sequence = self._grid()
         levels = []
         Ak = sp.csr_matrix(A)
-        for k, (coarse, axes) in enumerate(sequence):
-            # the finest level's restriction weighted by the dual-cell fractions (StencilHierarchy, ``weighted``)
-            P, R = prolongation(coarse, axes=axes), _restriction(coarse, axes, k == 0 and self.weighted)
+        for coarse, axes in sequence:
+            P, R = prolongation(coarse, axes=axes), _restriction(coarse, axes)
             levels.append((Ak, P, R))
             Ak = (R @ Ak @ P).tocsr()
             Ak.sort_indices()
@@ -506,8 +475,7 @@ class MultigridSolver:
 
             if old is not None:
                 old.release()  # before the new hierarchy exists: never two of them
-            self._stencil = StencilHierarchy(A, cells, sequence, smoother=self.smoother, parallel=self.parallel,
-                                             weighted=self.weighted)
+            self._stencil = StencilHierarchy(A, cells, sequence, smoother=self.smoother, parallel=self.parallel)
             self._preconditioner = self._stencil.preconditioner()
             self._built_iterations = float("inf")
             self.stats.setups += 1
@@ -517,7 +485,7 @@ class MultigridSolver:
 
             try:
                 self._stencil = StencilHierarchy(A, cells, sequence, smoother=self.smoother, parallel=self.parallel,
-                                                 recycle=old, weighted=self.weighted)
+                                                 recycle=old)
                 self._preconditioner = self._stencil.preconditioner()
             except ValueError as exc:  # no stencil of this grid (or an empty coarsest column): a CSR hierarchy
                 log.debug("stencil hierarchy not used: %s", exc)
