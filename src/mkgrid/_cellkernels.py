@@ -262,6 +262,17 @@ def _before(dot_i, cross_i, dot_j, cross_j):
 
 
 @njit(cache=True, inline="always")
+def _corner_2d(ax, ay, bx, by, s, orientation, dots, crosses, dets, c):
+    """Corner ``c`` of a quad with edges ``a`` (along axis 0) and ``b`` (axis 1) from it, ``s = (1-2c_0)(1-2c_1)``:
+    its determinant, ``|a x b|`` and ``a . b`` -- the references' arithmetic (``E_k = (1-2c_k) G_k`` flips signs
+    exactly, so the determinant is ``s`` times the edges' cross product)."""
+    cross = ax * by - ay * bx
+    dets[c] = s * cross * orientation
+    crosses[c] = abs(cross)
+    dots[c] = ax * bx + ay * by
+
+
+@njit(cache=True, inline="always")
 def _below(dot_c, cross_c, det_c, dot_k, cross_k, det_k):
     """Whether corner ``c``'s reported angle is smaller than corner ``k``'s: theta at a positive corner, 360 - theta
     at an inverted one (so every positive corner lies below every inverted one)."""
@@ -278,8 +289,8 @@ def _quality_rows_2d(v, orientation, i0, i1, tmin, tmax, inverted, aspect):
 
     A corner's angle is theta = atan2(|a x b|, a . b) of its two edges, reported as 360 - theta where its Jacobian
     determinant is negative (the references' rule).  The corners with the cell's extreme reported angles are found by
-    comparing the pairs (:func:`_below`), and atan2 is taken of those two only: it was 4 of a cell's 5 transcendental
-    calls (measured at 64^2 cells, 2 cores AMD EPYC, 2026-12-13: 0.42 -> 0.2 ms)."""
+    comparing the pairs (:func:`_below`), and atan2 is taken of those two only instead of all four (measured at 64^2
+    cells, 2 cores AMD EPYC, 2026-12-13: 0.42 -> 0.36 ms; the edge lengths' square roots are most of the rest)."""
     n1 = v.shape[1] - 1
     dots, crosses, dets = np.empty(4), np.empty(4), np.empty(4)
     for i in range(i0, i1):
@@ -288,21 +299,11 @@ def _quality_rows_2d(v, orientation, i0, i1, tmin, tmax, inverted, aspect):
             x1, y1 = v[i + 1, j, 0], v[i + 1, j, 1]
             x2, y2 = v[i + 1, j + 1, 0], v[i + 1, j + 1, 1]
             x3, y3 = v[i, j + 1, 0], v[i, j + 1, 1]
-            # VTK corners (0,0), (1,0), (1,1), (0,1): the edges to the neighbour along axis 0, then axis 1; the
-            # determinant's sign s = (1-2c_0)(1-2c_1) flips the edges' cross product exactly
-            for c in range(4):
-                if c == 0:
-                    ax, ay, bx, by, sg = x1 - x0, y1 - y0, x3 - x0, y3 - y0, 1.0
-                elif c == 1:
-                    ax, ay, bx, by, sg = x0 - x1, y0 - y1, x2 - x1, y2 - y1, -1.0
-                elif c == 2:
-                    ax, ay, bx, by, sg = x3 - x2, y3 - y2, x1 - x2, y1 - y2, 1.0
-                else:
-                    ax, ay, bx, by, sg = x2 - x3, y2 - y3, x0 - x3, y0 - y3, -1.0
-                cross = ax * by - ay * bx
-                dets[c] = sg * cross * orientation
-                crosses[c] = abs(cross)
-                dots[c] = ax * bx + ay * by
+            # VTK corners (0,0), (1,0), (1,1), (0,1): the edges to the neighbour along axis 0, then axis 1
+            _corner_2d(x1 - x0, y1 - y0, x3 - x0, y3 - y0, 1.0, orientation, dots, crosses, dets, 0)
+            _corner_2d(x0 - x1, y0 - y1, x2 - x1, y2 - y1, -1.0, orientation, dots, crosses, dets, 1)
+            _corner_2d(x3 - x2, y3 - y2, x1 - x2, y1 - y2, 1.0, orientation, dots, crosses, dets, 2)
+            _corner_2d(x2 - x3, y2 - y3, x0 - x3, y0 - y3, -1.0, orientation, dots, crosses, dets, 3)
             lo = hi = 0
             for c in range(1, 4):
                 if _below(dots[c], crosses[c], dets[c], dots[lo], crosses[lo], dets[lo]):
@@ -454,8 +455,8 @@ def _refine_middle(a, out):
 
 def refine_one_sided(w: np.ndarray, axes: int) -> np.ndarray:
     """The compiled :func:`mkgrid.solvers.estimate._refine_one_sided` along the first ``axes`` axes (each of at least
-    4 values): one pass per axis on a ``(before, n, after)`` view, no moved-axis copies (0.36 -> 0.05 ms for a
-    65^2 map, measured 2026-12-13)."""
+    4 values): one pass per axis on a ``(before, n, after)`` view, no moved-axis copies (a 33^2 map refined to 65^2:
+    212 -> 31 us; the whole error estimate at 64^2 0.36 -> 0.10 ms; 2 cores AMD EPYC, 2026-12-13)."""
     out = np.ascontiguousarray(w, dtype=np.float64)
     for axis in range(axes):
         shape = out.shape
