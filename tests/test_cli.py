@@ -509,3 +509,15 @@ def test_signal_subprocess(signame, code, tmp_path):
     assert stderr == f"mkgrid: interrupted by {signame}\n" and stdout == ""
     left = os.listdir(out) if out.exists() else []
     assert "report.json" not in left and not [n for n in left if n.startswith(".") or n.endswith(".tmp")], left
+
+
+def test_the_library_is_silent_without_logging_configured():
+    # a solve that stops unconverged logs a warning-level record; with no handler configured by the application
+    # nothing may reach stderr (Python's last-resort handler would print it), while the CLI still reports it
+    code = ("import warnings, mkgrid\n"
+            "warnings.simplefilter('ignore')\n"
+            "r = mkgrid.solve('1 + 50*x', n=8, maxiter=1)\n"
+            "assert not r.converged, r.status\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == "" and proc.stdout == ""

@@ -107,6 +107,32 @@ def test_cli_mesh_files(tmp_path, capsys):
     assert report["quality"]["inverted_cells"] == 0
 
 
+def test_cli_failed_mesh_write_leaves_no_report_and_no_files(tmp_path, capsys, monkeypatch):
+    # the second --mesh fails (a full disk) after the output folder and the first mesh were written: every file of
+    # the run goes, and other files in the folder stay
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    real = mkgrid.GridResult.save_mesh
+    calls = []
+
+    def save_mesh(self, path, **kw):
+        calls.append(path)
+        if len(calls) == 2:
+            raise OSError(28, "No space left on device")
+        return real(self, path, **kw)
+
+    monkeypatch.setattr(mkgrid.GridResult, "save_mesh", save_mesh)
+    code = main(["solve", "--density", "1 + x", "--n", "8", "--out", str(out), "--no-plots",
+                 "--mesh", str(tmp_path / "a.vtu"), "--mesh", str(out / "b.vtu")])
+    err = capsys.readouterr().err
+    assert code == 1 and err.count("\n") == 1
+    assert "cannot write --mesh" in err and "b.vtu" in err and "No space left on device" in err
+    assert len(calls) == 2
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+    assert not (tmp_path / "a.vtu").exists()
+
+
 @pytest.mark.parametrize("name, message", [("grid.stl", "unknown mesh file suffix '.stl'"),
                                            ("missing/grid.vtu", "does not exist")])
 def test_cli_bad_mesh_paths_are_refused_before_solving(tmp_path, capsys, name, message):

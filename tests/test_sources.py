@@ -137,6 +137,30 @@ def test_floor_never_violated_step_with_raised_coefficients():
     assert e.floor == 0.5 and dense_minimum(e) >= 0.5
 
 
+def test_floor_clips_a_deep_hole_before_interpolating():
+    # one sample far below the floor: clipped to the floor, the data lie in [0.5, 1], so the interpolant may ring
+    # only by a fraction of that range; interpolating the raw -1000 would ring into a peak of several hundred
+    values = np.ones((33, 33))
+    values[16, 16] = -1000.0
+    d = from_array(values, floor=0.5)
+    X, Y = lattice(((0, 1), (0, 1)), (321, 321))
+    rho = d.evaluate(X, Y)
+    assert rho.min() >= 0.5 and rho.max() < 1.2
+    # the hole stays a dip (the raised coefficients keep it above the floor), never a peak
+    assert 0.5 <= d.evaluate(np.array(0.5), np.array(0.5)) < 0.99
+
+
+def test_floor_above_every_sample_warns_of_a_constant_density():
+    values = 1.0 + RNG.random((9, 9))
+    with pytest.warns(mkgrid.DataWarning, match=r"floor=3 is at or above every sample.*constant 3"):
+        d = from_array(values, floor=3.0)
+    X, Y = lattice(((0, 1), (0, 1)), (41, 41))
+    assert np.max(np.abs(d.evaluate(X, Y) - 3.0)) < 1e-13
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", mkgrid.DataWarning)
+        from_array(values, floor=1.5)  # below some samples: no warning
+
+
 def test_floor_never_violated_without_raised_coefficients():
     X, Y = lattice(((0, 1), (0, 1)), (33, 33))
     values = 2.0 + np.sin(2 * np.pi * X) * np.sin(2 * np.pi * Y)
@@ -231,6 +255,13 @@ def test_solve_of_samples_matches_the_formula():
     (np.ones((3, 3), dtype=complex), ["values", "real numbers", "complex"]),
     (np.ones((3, 3), dtype=bool), ["values", "real numbers", "bool"]),
     ([[1.0, 2.0], [3.0]], ["values", "real numbers"]),
+    (np.ma.masked_array(np.ones((3, 3)), mask=np.eye(3, dtype=bool)), ["values", "masked array", "3 masked samples",
+                                                                        "filled"]),
+    (np.where(np.arange(16).reshape(4, 4) < 8, 1e-300, 1e300), ["values", "[1e-300, 1e+300]", "index (0, 0)",
+                                                                 "(2, 0)", "rescale"]),
+    (np.full((3, 3), np.finfo(float).max), ["values", "magnitudes outside", "rescale"]),
+    (np.full((3, 3), 5e-324), ["values", "magnitudes outside"]),
+    (np.where(np.eye(3) > 0, 1e13, 1.0), ["values", "contrast of 1e+13", "index (0, 0)", "(0, 1)", "floor="]),
 ])
 def test_bad_samples(values, words):
     with pytest.raises(InputError) as info:
@@ -239,6 +270,19 @@ def test_bad_samples(values, words):
     assert "\n" not in message
     for w in words:
         assert w in message, message
+
+
+def test_contrast_and_magnitude_limits_are_inclusive():
+    # exactly at the limits the samples are accepted (and the normalised density is finite and positive)
+    ok = np.where(np.eye(4) > 0, sources.MAX_CONTRAST, 1.0)
+    assert from_array(ok).floor > 0
+    assert from_array(np.full((3, 3), sources.MAX_MAGNITUDE)).normalized().evaluate(np.array(0.3), np.array(0.6)) \
+        == pytest.approx(1.0)
+    # a floor turns the zeros of a 0/1 mask into an admissible contrast, and a too small one is named
+    mask = np.where(np.arange(16).reshape(4, 4) % 3 == 0, 1.0, 0.0)
+    assert from_array(mask, floor=1e-3).floor == 1e-3
+    with pytest.raises(InputError, match=r"contrast of 1e\+200"):
+        from_array(mask, floor=1e-200)
 
 
 @pytest.mark.parametrize("floor", [0, -1.0, float("nan"), float("inf"), "1", True])
@@ -251,6 +295,15 @@ def test_bad_floor(floor):
 def test_bad_smooth(smooth):
     with pytest.raises(InputError, match="smooth must be"):
         from_array(np.ones((3, 3)), smooth=smooth)
+
+
+@pytest.mark.parametrize("smooth", [1e12, 1e300, (1.0, 40.0)])
+def test_smooth_wider_than_the_lattice_is_refused(smooth):
+    with pytest.raises(InputError) as info:
+        from_array(1.0 + RNG.random((33, 21)), smooth=smooth)
+    message = str(info.value)
+    assert "wider than the lattice" in message and "32 cells" in message and "at most 32" in message
+    from_array(1.0 + RNG.random((33, 21)), smooth=32.0)  # the widest accepted
 
 
 @pytest.mark.parametrize("box, words", [
@@ -296,7 +349,7 @@ def test_image_defaults(tmp_path):
     assert d.box == ((0.0, 1.0), (0.0, 1.0))  # the unit square, whatever the aspect ratio
     assert dense_minimum(d, 301) >= sources.IMAGE_FLOOR
     assert load_density_file(path).floor == sources.IMAGE_FLOOR
-    with pytest.raises(InputError, match="values has .* <= 0"):
+    with pytest.raises(InputError, match=r"a.png.* pixels of grey level 0 .*floor=None"):
         from_image(path, floor=None)
     box = ((0.0, 2.0), (0.0, 4.0))
     assert from_image(path, box=box).box == box
@@ -344,6 +397,30 @@ def test_bad_images(tmp_path):
     write(tmp_path / "thin.png", np.full((1, 5), 9, dtype=np.uint8))
     with pytest.raises(InputError, match="at least 2 x 2"):
         load_array_file(tmp_path / "thin.png")
+
+
+def test_image_errors_name_the_file_and_the_pixel_as_it_is_read(tmp_path):
+    # pixel (row 1, column 2) counted from the top left, whatever the lattice's orientation
+    grey = np.full((4, 5), 0.5, dtype=np.float32)
+    grey[1, 2] = np.inf
+    grey[3, 0] = np.nan
+    Image.fromarray(grey, mode="F").save(tmp_path / "bad.tif")
+    with pytest.raises(InputError) as info:
+        from_image(tmp_path / "bad.tif")
+    message = str(info.value)
+    assert "bad.tif" in message and "2 non-finite pixels" in message and "row 1, column 2" in message
+    dark = np.full((4, 5), 200, dtype=np.uint8)
+    dark[2, 3] = dark[3, 1] = 0
+    write(tmp_path / "dark.png", dark)
+    with pytest.raises(InputError) as info:
+        from_image(tmp_path / "dark.png", floor=None)
+    message = str(info.value)
+    assert "dark.png" in message and "2 pixels of grey level 0" in message and "row 2, column 3" in message
+    write(tmp_path / "white.png", np.full((4, 5), 255, dtype=np.uint8))
+    with pytest.raises(InputError, match=r"white.png.*20 pixels of grey level 0 after invert.*row 0, column 0"):
+        from_image(tmp_path / "white.png", floor=None, invert=True)
+    with pytest.raises(InputError, match=r"^image file .*dark.png.*: smooth = 100 sample cells is wider"):
+        from_image(tmp_path / "dark.png", smooth=100)
 
 
 # -- scattered samples -------------------------------------------------------------------------------------------
@@ -398,6 +475,10 @@ def test_samples_3d_and_default_resolution():
      ["1 point outside the box", "row 2"]),
     (np.array([[0, 0], [1, 0], [0, 1], [1, 1.0]]), np.array([1, 0, 1, 1.0]), {}, ["values", "<= 0", "row 1"]),
     (np.array([[0, 0], [1, 0], [0, 1], [1, 1.0]]), np.ones(4), {"resolution": 1}, ["resolution"]),
+    (np.array([[0, 0], [1, 0], [0, 1], [1, 1.0]]), np.ones(4), {"resolution": 10**6},
+     ["resolution (1000000, 1000000)", "1e+12 samples", "TiB", "smaller resolution"]),
+    (np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0.0], [0.5, 0.2, 0]]), np.ones(5),
+     {"box": ((0, 1), (0, 1), (0, 1))}, ["degenerate", "plane", "no volume"]),
 ])
 def test_bad_samples_scattered(points, values, kw, words):
     with pytest.raises(InputError) as info:
@@ -448,3 +529,32 @@ def test_file_errors(tmp_path):
         assert "\n" not in message
         for w in words:
             assert w in message, message
+
+
+# -- arrays given to solve -----------------------------------------------------------------------------------------
+
+
+def test_solve_spans_array_samples_over_the_solve_box():
+    # the linear density 1 + x' on the box [0, 4] x [0, 1], sampled there: its exact 1-D map along x is
+    # x' = -1 + sqrt(1 + (x / 4) * 24) (the mass fraction to the left is equidistributed), whatever y
+    box = ((0.0, 4.0), (0.0, 1.0))
+    X, _ = lattice(box, (41, 11))
+    r = mkgrid.solve(1.0 + X, n=(16, 4), box=box)
+    assert r.converged and r.grid.box == box
+    x = np.linspace(0.0, 4.0, 17)
+    exact = -1.0 + np.sqrt(1.0 + 24.0 * x / 4.0)
+    assert np.max(np.abs(r.vertices[..., 0] - exact[:, None])) < 0.02
+    as_list = mkgrid.solve((1.0 + X).tolist(), n=(16, 4), box=box)  # nested lists are samples too
+    assert np.array_equal(as_list.vertices, r.vertices)
+
+
+@pytest.mark.parametrize("density, kw, words", [
+    (np.ones((5, 5, 5)), {"dim": 2}, ["3-D array of samples", "(5, 5, 5)", "dim=2", "pass dim=3"]),
+    (np.ones((5, 5)), {"dim": 3}, ["2-D array of samples", "dim=3"]),
+    ({"rho": 1}, {}, ["an array of samples", "a Density", "{'rho': 1}"]),
+])
+def test_solve_names_a_density_of_the_wrong_kind_or_dimension(density, kw, words):
+    with pytest.raises(InputError) as info:
+        mkgrid.solve(density, n=4, **kw)
+    for w in words:
+        assert w in str(info.value), str(info.value)

@@ -8,9 +8,12 @@ Quick use::
     result.diagnostics.error                # equidistribution error (4.5)
 """
 
+import logging
+
 from .density import Density
 from .errors import (
     ConvergenceWarning,
+    DataWarning,
     FoldedMapWarning,
     InputError,
     MassQuadratureWarning,
@@ -24,6 +27,10 @@ from .move import move_mesh
 from .solvers import EXIT_CODES, METHODS, GridResult, NewtonOptions, Status, ThesisOptions, follow, solve
 
 __version__ = "0.1.0"
+
+# a library's loggers stay silent until the application configures logging (without a handler Python's last-resort
+# handler would print every warning-level record to stderr); the CLI adds its own handler
+logging.getLogger(__name__).addHandler(logging.NullHandler())
 
 #: submodules loaded on first use (``mkgrid.monitors.arc_length`` after ``import mkgrid``)
 _LAZY = ("monitors", "sources", "mapping", "meshes", "quality", "io", "plot")
@@ -39,4 +46,4 @@ def __getattr__(name):
 __all__ = ["solve", "follow", "GridResult", "NewtonOptions", "ThesisOptions", "METHODS", "Status", "EXIT_CODES",
            "Density", "Grid", "example", "EXAMPLES", "exact_map", "InputError", "MassQuadratureWarning",
            "ConvergenceWarning", "UnderResolvedWarning", "PoorQualityWarning", "FoldedMapWarning",
-           "RefusedOutputError", "move_mesh", "monitors"]
+           "DataWarning", "RefusedOutputError", "move_mesh", "monitors"]

@@ -32,6 +32,7 @@ write that fails (1) or is interrupted (130, 143) leaves no temporary file, no
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import signal
@@ -300,15 +301,28 @@ def _write(result, out: Path, plots: bool) -> list:
         raise InputError(f"cannot write the output files in {str(out)!r}: {e.strerror or e}") from None
 
 
-def _write_meshes(result, paths: list[Path], cells: str | None) -> list[Path]:
-    """``--mesh``: every mesh file, each written whole (:func:`mkgrid.meshes.save_mesh`)."""
+def _write_all(result, args) -> list:
+    """The output folder (:func:`_write`), then every ``--mesh`` file, each written whole
+    (:func:`mkgrid.meshes.save_mesh`).  If a mesh cannot be written (or the run is interrupted), the meshes this
+    run wrote and the output folder's files of mkgrid's names are removed before the error propagates: no
+    ``report.json`` is left that describes a run whose files are missing."""
+    from . import io
+
+    files = _write(result, args.out, plots=not args.no_plots)
     written = []
-    for path in paths:
-        try:
-            written.append(result.save_mesh(path, cells=cells))
-        except OSError as e:
-            raise InputError(f"cannot write --mesh {str(path)!r}: {e.strerror or e}") from None
-    return written
+    try:
+        for path in args.mesh:
+            try:
+                written.append(result.save_mesh(path, cells=args.mesh_cells))
+            except OSError as e:
+                raise InputError(f"cannot write --mesh {str(path)!r}: {e.strerror or e}") from None
+    except BaseException:
+        for path in written:
+            with contextlib.suppress(OSError):
+                Path(path).unlink(missing_ok=True)
+        io.remove_outputs(args.out)
+        raise
+    return files + written
 
 
 def _check_mesh_paths(paths: list[Path]) -> None:
@@ -355,8 +369,7 @@ def _solve(args) -> int:
             _check_mesh_paths(args.mesh)
         result = solve(density, n=args.n, dim=dim, box=args.box, method=args.method, **options)
         _check_signals()
-        files = _write(result, args.out, plots=not args.no_plots)
-        files += _write_meshes(result, args.mesh, args.mesh_cells)
+        files = _write_all(result, args)
     except BaseException:
         _remove_created(created)  # those still empty
         raise
@@ -414,8 +427,7 @@ def _solve_distributed(args) -> int:
     if root:
         try:
             _check_signals()
-            files = _write(result, args.out, plots=not args.no_plots)
-            files += _write_meshes(result, args.mesh, args.mesh_cells)
+            files = _write_all(result, args)
             code = result.exit_code
         except InputError as e:
             _remove_created(created)

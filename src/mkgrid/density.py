@@ -631,6 +631,16 @@ class Density:
 def as_density(density, dim: int, box=None) -> Density:
     """Turn an example number, an expression string, a callable, an array of samples or a :class:`Density` into a
     :class:`Density` on ``box`` (default: the density's own box, else the unit box)."""
+    if isinstance(density, (np.ndarray, list, tuple)):
+        # samples span the box they are given for: the solve's (default the unit box), as ``--box`` does on the
+        # command line
+        from .sources import from_array
+
+        ndim = np.ndim(density) if not isinstance(density, np.ndarray) else density.ndim
+        if ndim in (2, 3) and ndim != dim:
+            raise InputError(f"density is a {ndim}-D array of samples (shape {np.shape(density)}) but dim={dim}; "
+                             f"pass dim={ndim} or leave dim out")
+        return from_array(density, box=box if box is not None else as_box(None, dim))
     out = _as_density(density, dim)
     if box is None:
         return out if out.box is not None else out.on_box(as_box(None, dim))
@@ -653,12 +663,15 @@ def _as_density(density, dim: int) -> Density:
     if isinstance(density, str):
         # the compiled program is NumPy ufuncs on a stack of its own: pointwise, and safe on several threads
         return Density(compile_expression(density, dim), dim, name=density, thread_safe=True)
-    if isinstance(density, np.ndarray):
-        from .sources import from_array
-
-        return from_array(density)
     if callable(density):
         return Density(density, dim)
     raise InputError(
-        f"density must be an example number, an expression string or a callable rho'(x, y[, z]), got {density!r}"
+        f"density must be an example number, an expression string, a callable rho'(x, y[, z]), an array of samples "
+        f"or a Density, got {_short(density)}"
     )
+
+
+def _short(value) -> str:
+    """``repr(value)`` cut to one short line for a message."""
+    text = " ".join(repr(value).split())
+    return text if len(text) <= 80 else text[:77] + "..."

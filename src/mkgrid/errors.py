@@ -1,7 +1,7 @@
 """Exceptions and warnings raised by mkgrid."""
 
 __all__ = ["InputError", "MassQuadratureWarning", "ConvergenceWarning", "UnderResolvedWarning", "PoorQualityWarning",
-           "RefusedOutputError", "FoldedMapWarning"]
+           "RefusedOutputError", "FoldedMapWarning", "DataWarning"]
 
 
 class InputError(ValueError):
@@ -30,3 +30,7 @@ class RefusedOutputError(Exception):
 
 class FoldedMapWarning(UserWarning):
     """The interpolated map is not one-to-one: its Jacobian determinant is not positive on the whole box."""
+
+
+class DataWarning(UserWarning):
+    """Data that give a density other than the one probably meant (a floor at or above every sample: a constant)."""

@@ -24,7 +24,8 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["save_npz", "load_npz", "save_report", "json_safe", "save_vtk", "vtk_order", "write_outputs",
-           "atomic_path", "new_run_id", "DATA_FILES", "PICTURES", "REPORT", "OUTPUT_FILES", "TEMP_SUFFIX"]
+           "remove_outputs", "atomic_path", "new_run_id", "DATA_FILES", "PICTURES", "REPORT", "OUTPUT_FILES",
+           "TEMP_SUFFIX"]
 
 log = logging.getLogger(__name__)
 
@@ -306,8 +307,9 @@ def _remove(path: Path) -> None:
         path.unlink(missing_ok=True)
 
 
-def _remove_outputs(out: Path) -> None:
-    """Remove every file of mkgrid's names from ``out``, ignoring errors (cleaning up after a failure)."""
+def remove_outputs(out) -> None:
+    """Remove every file of mkgrid's names from folder ``out``, ignoring errors (cleaning up after a failure)."""
+    out = Path(out)
     for name in OUTPUT_FILES:
         with suppress(OSError):
             _remove(out / name)
@@ -371,6 +373,6 @@ def write_outputs(result, out, *, plots: bool = True, run_id: str | None = None)
             _remove(out / name)
         files.append(save_report(result, out / REPORT, run_id=run_id))
     except BaseException:
-        _remove_outputs(out)
+        remove_outputs(out)
         raise
     return files

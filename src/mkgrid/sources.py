@@ -22,12 +22,13 @@ from __future__ import annotations
 import logging
 import math
 import numbers
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 from .density import Density
-from .errors import InputError
+from .errors import DataWarning, InputError
 from .grid import as_box
 
 __all__ = [
@@ -42,6 +43,8 @@ __all__ = [
     "ARRAY_SUFFIXES",
     "IMAGE_SUFFIXES",
     "UNDERSHOOT",
+    "MAX_CONTRAST",
+    "MAX_MAGNITUDE",
     "default_floor",
     "samples_resolution",
     "scattered_to_lattice",
@@ -61,6 +64,12 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
 
 #: without ``floor=``, how far below the least sample the interpolant may go (a fraction of it)
 UNDERSHOOT = 0.05
+#: the largest ratio of the largest to the least sample (after the floor) that :func:`from_array` accepts: a grid
+#: that equidistributed more would need cells 10^12 times larger than others (docs/data-in.md)
+MAX_CONTRAST = 1e12
+#: samples (after the floor) must lie within [1/MAX_MAGNITUDE, MAX_MAGNITUDE]: the interpolation's linear solves,
+#: the mass and the normalisation stay far from overflow and underflow
+MAX_MAGNITUDE = 1e200
 
 _CHUNK = 1 << 16  # points per evaluation chunk (keeps the work arrays in cache)
 
@@ -397,7 +406,11 @@ def _count(n: int, what: str) -> str:
 
 
 def _real_array(values, name: str) -> np.ndarray:
-    """``values`` as a float array, or an :class:`InputError` for a non-numeric one."""
+    """``values`` as a float array, or an :class:`InputError` for a non-numeric or masked one."""
+    if isinstance(values, np.ma.MaskedArray) and np.ma.is_masked(values):
+        count = int(np.ma.count_masked(values))
+        raise InputError(f"{name} is a masked array with {_count(count, 'masked sample')}; a density needs every "
+                         f"sample: fill them first (e.g. {name}.filled(...))")
     try:
         arr = np.asarray(values)
     except Exception as exc:  # ragged lists and other things NumPy refuses
@@ -450,6 +463,32 @@ def _lattice_array(values, name: str = "values") -> np.ndarray:
                              f"(shape {arr.shape})")
     _check_finite(arr, name)
     return arr
+
+
+def _check_smooth_width(sigma: tuple[float, ...], shape, name: str = "smooth") -> None:
+    """Refuse a Gaussian wider than the lattice: beyond its longest axis the smoothed data are nearly constant,
+    and SciPy's kernel of radius 4 sigma would be built (memory and time without bound)."""
+    widest = max(shape) - 1
+    for s in sigma:
+        if s > widest:
+            raise InputError(f"{name} = {s:g} sample cells is wider than the lattice ({widest} cells along its "
+                             f"longest axis, shape {tuple(shape)}); smoothing beyond that leaves a nearly constant "
+                             f"density: give at most {widest}")
+
+
+def _check_range(arr: np.ndarray, name: str = "values") -> None:
+    """Refuse positive samples whose magnitude or contrast the solve cannot represent (:data:`MAX_MAGNITUDE`,
+    :data:`MAX_CONTRAST`), naming the extreme samples."""
+    top, low = float(arr.max()), float(arr.min())
+    where_top, where_low = _index(np.argmax(arr), arr.shape), _index(np.argmin(arr), arr.shape)
+    if top > MAX_MAGNITUDE or low < 1.0 / MAX_MAGNITUDE:
+        raise InputError(f"{name} range over [{low:.3g}, {top:.3g}] (least at index {where_low}, largest at "
+                         f"{where_top}); magnitudes outside [{1 / MAX_MAGNITUDE:.0e}, {MAX_MAGNITUDE:.0e}] are not "
+                         f"supported: rescale the samples (a solve scales the density to mean one anyway)")
+    if top > MAX_CONTRAST * low:
+        raise InputError(f"{name} have a contrast of {top / low:.3g} (largest {top:.3g} at index {where_top}, least "
+                         f"{low:.3g} at {where_low}); at most {MAX_CONTRAST:.0e} is supported: give a floor, e.g. "
+                         f"floor={top * 1e-6:.3g} for a contrast of 1e6")
 
 
 def smooth_lattice(values: np.ndarray, sigma) -> np.ndarray:
@@ -513,7 +552,8 @@ def from_array(values, *, box=None, floor=None, smooth: float = 0.0, name: str |
         The box the lattice spans (default: the unit square or cube).
     floor : float, optional
         The least value of the density, > 0.  Samples may then be anything
-        finite (those below the floor are clipped to it).  Default
+        finite: those below the floor are clipped to it before smoothing and
+        interpolation.  Default
         (:func:`default_floor`): every sample must be > 0, and the floor is
         the least B-spline coefficient of the interpolant when that is within
         :data:`UNDERSHOOT` (5 %) of the least sample (then nothing is
@@ -536,8 +576,17 @@ def from_array(values, *, box=None, floor=None, smooth: float = 0.0, name: str |
     InputError
         One line naming the parameter and the problem: samples that are NaN,
         infinite, non-numeric, not 2-D or 3-D, fewer than 2 along an axis, or
-        (without ``floor``) not positive; a floor that is not finite and
-        positive; a negative or non-finite ``smooth``; a bad ``box``.
+        (without ``floor``) not positive, masked, of a magnitude outside
+        [1e-200, 1e200] or a contrast (largest over least, after the floor)
+        above :data:`MAX_CONTRAST` = 1e12; a floor that is not finite and
+        positive; a negative or non-finite ``smooth``, or one wider than the
+        lattice; a bad ``box``.
+
+    Warns
+    -----
+    DataWarning
+        Where ``floor`` is at or above every sample: the density is then the
+        constant ``floor``.
 
     Notes
     -----
@@ -561,12 +610,22 @@ def from_array(values, *, box=None, floor=None, smooth: float = 0.0, name: str |
     floor = _check_floor(floor)
     sigma = _check_smooth(smooth, dim)
     box = as_box(box, dim)
+    _check_smooth_width(sigma, arr.shape)
     if floor is None:
         bad = arr <= 0
         if bad.any():
             first = _index(np.argmax(bad), arr.shape)
             raise InputError(f"values has {_count(int(bad.sum()), 'sample')} <= 0 (first at index {first}: "
                              f"{float(arr[first])!r}); a density must be positive: give floor=... to clip them")
+    else:
+        if float(arr.max()) <= floor:
+            warnings.warn(f"floor={floor:g} is at or above every sample (the largest is {float(arr.max()):.6g}): "
+                          f"the density is the constant {floor:g} and the grid stays uniform; give a floor below "
+                          f"the data", DataWarning, stacklevel=2)
+        # clipped before smoothing and interpolation: a sample far below the floor would otherwise ring through
+        # the spline into a spurious peak next to it (raising coefficients afterwards only bounds it from below)
+        arr = np.maximum(arr, floor)
+    _check_range(arr)
     arr = smooth_lattice(arr, sigma)
     spline, floor, raised, most = _positive_spline(arr, box, floor)
     if raised:
@@ -597,7 +656,8 @@ def _grey_levels(image) -> np.ndarray:
         return np.asarray(image, dtype=float) / 65535.0
     if mode in ("I", "F"):
         arr = np.asarray(image, dtype=float)
-        top = float(np.max(np.abs(arr))) if arr.size else 0.0
+        finite = np.isfinite(arr)  # NaN or infinite pixels stay so, for _read_image to name them
+        top = float(np.max(np.abs(arr[finite]))) if finite.any() else 0.0
         if mode == "I" and top <= 65535.0 and top > 255.0:
             top = 65535.0  # a 16-bit image that Pillow opened as 32-bit integers
         return arr / top if top > 0 else arr
@@ -627,6 +687,11 @@ def _read_image(path: Path) -> np.ndarray:
                          f"{' '.join(str(exc).split())[:160]})") from None
     if grey.ndim != 2 or min(grey.shape) < 2:
         raise InputError(f"image file {str(path)!r} is {grey.shape} pixels; it needs at least 2 x 2")
+    bad = ~np.isfinite(grey)
+    if bad.any():
+        row, col = _index(np.argmax(bad), grey.shape)
+        raise InputError(f"image file {str(path)!r} has {_count(int(bad.sum()), 'non-finite pixel')} (NaN or "
+                         f"infinite; the first at row {row}, column {col} from the top left)")
     # rows run top to bottom: the top-left pixel goes to (x_min, y_max)
     return np.ascontiguousarray(grey[::-1, :].T)
 
@@ -672,8 +737,18 @@ def from_image(path, *, invert: bool = False, floor=IMAGE_FLOOR, smooth=None, bo
     grey = _read_image(path)
     if invert:
         grey = 1.0 - grey
+    if floor is None:
+        bad = grey[:, ::-1].T <= 0  # as the image is read: values[i, j] = pixel[H - 1 - j, i]
+        if bad.any():
+            row, col = _index(np.argmax(bad), bad.shape)
+            raise InputError(f"image file {str(path)!r} has {_count(int(bad.sum()), 'pixel')} of grey level 0"
+                             f"{' after invert' if invert else ''} (the first at row {row}, column {col} from the "
+                             f"top left) and floor=None: give a floor > 0")
     sigma = image_smooth(grey.shape, smooth)
-    return from_array(grey, box=box, floor=floor, smooth=sigma, name=path.name)
+    try:
+        return from_array(grey, box=box, floor=floor, smooth=sigma, name=path.name)
+    except InputError as exc:
+        raise InputError(f"image file {str(path)!r}: {exc}") from None
 
 
 def _check_points(points, values, box, name="points"):
@@ -738,6 +813,19 @@ def _resolution(resolution, box) -> tuple[int, ...]:
     return tuple(int(r) for r in items) * (d if len(items) == 1 else 1)
 
 
+def _check_lattice_memory(shape: tuple[int, ...]) -> None:
+    """Refuse a resampling lattice that does not fit in memory (:func:`mkgrid.resources.memory_budget`): its
+    coordinates, their stack and the interpolated values take about ``2d + 4`` floats per sample."""
+    from .resources import format_bytes, memory_budget
+
+    samples = math.prod(shape)
+    need = samples * 8 * (2 * len(shape) + 4)
+    budget, source = memory_budget()
+    if budget is not None and need > budget:
+        raise InputError(f"resolution {tuple(shape)} is a lattice of {samples:.3g} samples, which needs about "
+                         f"{format_bytes(need)}; {format_bytes(budget)} {source}: give a smaller resolution")
+
+
 def scattered_to_lattice(points, values, *, box=None, resolution=None) -> tuple[np.ndarray, tuple]:
     """Scattered samples resampled on a uniform lattice of ``box``: linear (Delaunay) inside the convex hull,
     the nearest sample's value outside it.
@@ -750,13 +838,14 @@ def scattered_to_lattice(points, values, *, box=None, resolution=None) -> tuple[
     pts, vals, box = _check_points(points, values, box)
     M, d = pts.shape
     shape = samples_resolution(M, box) if resolution is None else _resolution(resolution, box)
+    _check_lattice_memory(shape)
     axes = [np.linspace(a, b, m) for (a, b), m in zip(box, shape)]
     lattice = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, d)
     try:
         linear = LinearNDInterpolator(pts, vals)
     except QhullError:
         raise InputError(f"points are degenerate: all {M} lie on one {'line' if d == 2 else 'plane'}, "
-                         f"so they cover no area of the {d}-D box") from None
+                         f"so they cover no {'area' if d == 2 else 'volume'} of the {d}-D box") from None
     out = linear(lattice)
     hole = np.isnan(out)
     if hole.any():

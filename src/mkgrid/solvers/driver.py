@@ -208,8 +208,13 @@ def _dimension(density, n, box) -> int:
         return example(int(density)).dim
     if isinstance(density, Density):
         return density.dim
-    if isinstance(density, np.ndarray) and density.ndim in (2, 3):
-        return density.ndim
+    if isinstance(density, (np.ndarray, list, tuple)):
+        try:
+            ndim = np.ndim(density)
+        except ValueError:  # a ragged list: from_array names the problem
+            ndim = 2
+        if ndim in (2, 3):
+            return ndim
     return 2
 
 
