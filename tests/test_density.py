@@ -265,3 +265,14 @@ def test_one_bad_quadrature_node_is_found(bad, kind):
     dens = Density(lambda x, y: np.where((x > 0.49) & (x < 0.5) & (y > 0.49) & (y < 0.5), bad, 1.0), 2, name="hole")
     with pytest.raises(InputError, match=f"'hole' is {kind} at x=0.49.*quadrature node"):
         dens.mass()
+
+
+def test_complex_values_are_refused_not_truncated():
+    # NumPy's float conversion would drop the imaginary part with a ComplexWarning only
+    d = Density(lambda x, y: 1 + x + 5j * y, 2)
+    with pytest.raises(InputError, match=r"density '<lambda>' returned complex values \(dtype complex128\)"):
+        d.evaluate(np.linspace(0, 1, 5), np.linspace(0, 1, 5))
+    with pytest.raises(InputError, match="returned complex values"):
+        mkgrid.solve(lambda x, y: 1 + x + 5j * y, n=8)
+    real = Density(lambda x, y: (1 + x + 0j).real, 2)  # a real part taken by the caller is fine
+    assert real.evaluate(np.array(0.5), np.array(0.0)) == 1.5

@@ -125,3 +125,30 @@ def test_bad_frames_and_options_are_named():
         list(mkgrid.follow(["1 + x", mkgrid.Density(lambda x, y, z: 1 + x, 3)], n=8))
     with pytest.raises(InputError, match="unknown option"):
         list(mkgrid.follow(["1 + x"], n=8, bogus=1))
+
+
+def test_arguments_are_checked_when_follow_is_called():
+    # a generator would check nothing before its first frame: these fail at the call, before any iteration
+    cases = [
+        (lambda: mkgrid.follow([], n=-5), "n must be at least 2"),
+        (lambda: mkgrid.follow(["1 + x"], n=(16,)), r"n must be one integer or one per axis .*n=\(16,\)"),
+        (lambda: mkgrid.follow([], n=8, bogus=1), "unknown option bogus"),
+        (lambda: mkgrid.follow("1 + x", n=8), "densities must be an iterable .*got one expression string"),
+        (lambda: mkgrid.follow(5, n=8), "densities must be an iterable .*got 5"),
+        (lambda: mkgrid.follow(mkgrid.Density(lambda x, y: 1 + x, 2), n=8), "densities must be an iterable"),
+        (lambda: mkgrid.follow([], n=8, extrapolate="yes"), "extrapolate must be True or False"),
+    ]
+    for call, words in cases:
+        with pytest.raises(InputError, match=words):
+            call()
+
+
+def test_poor_quality_warnings_point_at_the_callers_line():
+    # the thin diagonal layer of tests/test_result_meshes.py: angles below 5 degrees
+    expr = "1 + 1000*exp(-(x-y)**2/0.002)"
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        list(mkgrid.follow([expr], n=32))
+        mkgrid.solve(expr, n=32)
+    poor = [w for w in caught if issubclass(w.category, mkgrid.PoorQualityWarning)]
+    assert len(poor) == 2 and all(w.filename == __file__ for w in poor), [w.filename for w in poor]

@@ -1,6 +1,7 @@
 """Hard densities: steep ramps, exponentials, high-contrast peaks -- converged on a usable grid, or honestly not."""
 
 import contextlib
+import warnings
 
 import numpy as np
 import pytest
@@ -154,3 +155,60 @@ def test_a_failing_linear_solver_is_a_status_not_a_traceback(monkeypatch, method
         mkgrid.solve(1, n=16, method=method)
     assert r.status == "linear_solver_failed" and r.exit_code == 7 and not r.converged
     assert "BiCGSTAB failed" in r.message
+
+
+def test_a_pure_gaussian_converges_where_its_iterate_diverged_once():
+    """exp(-r^2/0.005) (contrast 5e21 over the square): a first Newton step sends vertices 1e5 box lengths away,
+    where the dual-cell mean cancels to 0; that was reported as a non-positive density (an InputError, exit 1).
+    The trial step is the solver's, so the line search shortens it, and the grid converges."""
+    r = mkgrid.solve("exp(-((x-.5)**2+(y-.5)**2)/0.005)", n=32)
+    assert r.converged, r.message
+    _usable(r)
+    # the mass within r < 0.1 is 1 - exp(-2) = 86 % of the Gaussian's: most cells shrink onto the centre
+    radius = np.hypot(r.vertices[..., 0] - 0.5, r.vertices[..., 1] - 0.5)
+    assert np.mean(radius < 0.1) > 0.5
+
+
+@pytest.mark.parametrize("expr", ["exp(50*x)", "exp(100*x)", "exp(700*x)"])
+def test_steep_exponentials_end_with_a_status_not_an_error(expr):
+    """Finite, positive densities whose solves break down (a wild iterate, a singular LU factor): a status, an
+    exit code and a finite report, never an InputError or a SciPy traceback."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # NumPy's overflow warnings must not leak either
+        warnings.simplefilter("ignore", UnderResolvedWarning)
+        r = mkgrid.solve(expr, n=16)
+    assert r.status != "converged" or (r.diagnostics.tangled_cells == 0 and r.diagnostics.outside_vertices == 0)
+    if not r.converged:
+        assert r.exit_code == mkgrid.EXIT_CODES[mkgrid.Status(r.status)] > 0 and r.message
+
+
+def test_a_density_that_is_not_positive_inside_the_box_is_still_named():
+    """The other side of the same check: where the density itself is not positive at a (reflected) vertex, it is
+    bad input, and the point named lies in the box."""
+    from mkgrid.errors import InputError
+    from mkgrid.solvers.problem import NonFiniteIterate, Problem
+
+    grid = Grid(8, 2)
+    dens = mkgrid.Density(lambda x, y: np.where(x > 0.9, -1.0, 1.0), 2).on_box(grid.box)
+    prob = Problem(grid, dens, average=False)
+    vertices = grid.points.copy()
+    vertices[2, 3] = (2.95, 0.4)  # reflects to (0.95, 0.4): where the density is -1
+    rho = np.ones(grid.shape)
+    rho[2, 3] = -1.0
+    with pytest.raises(InputError, match=r"not positive at x=0\.95, y=0\.4 .*value -1\.0"):
+        prob._not_positive(rho, vertices, None)
+    vertices[2, 3] = (0.25, 0.4)  # the point value is fine: the dual-cell mean failed, the iterate is at fault
+
+    class Dual:
+        screened = np.array([2 * 9 + 3])
+        centre = np.array([1.0])
+
+    with pytest.raises(NonFiniteIterate, match="dual-cell density of the iterate is not positive"):
+        prob._not_positive(rho, vertices, Dual())
+
+
+def test_a_tangled_message_also_counts_the_vertices_outside():
+    r = mkgrid.solve("1+1e4*exp(-((x-1)**2+(y-1)**2)/0.005)", n=32)
+    assert r.status == "tangled"
+    outside = r.diagnostics.outside_vertices
+    assert outside > 0 and f"and {outside} vertices lie outside the box" in r.message

@@ -171,6 +171,8 @@ def test_solve_with_a_monitor_concentrates_cells_at_the_layer():
     ({"smooth": (1.0, 2.0, 3.0)}, "smooth must be one number or one per axis"),
     ({"samples": 2}, "samples must be an integer >= 3"),
     ({"samples": 10.5}, "samples must be"),
+    ({"samples": 10**9}, r"samples \(1000000000, 1000000000\) is a lattice of 1e\+18 samples.*reduce samples"),
+    ({"smooth": 1e6}, r"smooth = 1e\+06 sample cells is wider than the lattice \(256 cells"),
     ({"dim": 4}, "dim must be 2 or 3"),
     ({"box": ((0, 1), (1, 0))}, "upper bound"),
 ])
@@ -185,6 +187,7 @@ def test_bad_f():
         (lambda: gradient("w"), "unknown name"),
         (lambda: gradient(lambda x, y: 1 / 0), "f '<lambda>' failed when evaluated .ZeroDivisionError"),
         (lambda: gradient(lambda x, y: np.log(x)), "not finite at x=0, y=0"),
+        (lambda: gradient(lambda x, y: x + 1j * y), "returned complex values .*complex128"),
         (lambda: gradient(3), "f must be an expression string"),
         (lambda: gradient(np.array([[1.0, np.nan], [1.0, 1.0]])), "f has 1 NaN sample"),
         (lambda: gradient(np.ones(4)), "f must be a 2-D or 3-D array"),

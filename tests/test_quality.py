@@ -128,8 +128,8 @@ def test_good_grid_does_not_warn():
 def test_as_dict_is_plain_json():
     d = grid_quality(Grid(3).points).as_dict()
     assert set(d) == {"min_angle", "max_angle", "max_aspect_ratio", "max_skewness", "inverted_cells",
-                      "small_angle_cells"}
-    assert all(type(x) in (float, int) for x in d.values())
+                      "small_angle_cells", "poor"}
+    assert all(type(x) in (float, int, bool) for x in d.values()) and d["poor"] is False
     json.dumps(d, allow_nan=False)
 
 

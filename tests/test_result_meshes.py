@@ -84,6 +84,8 @@ def test_small_angles_warn_but_keep_the_status():
     assert r.diagnostics.tangled_cells == 0 and r.quality.min_angle < 5.0
     poor = [w for w in caught if issubclass(w.category, PoorQualityWarning)]
     assert len(poor) == 1 and f"{r.quality.min_angle:.2g}" in str(poor[0].message)
+    assert r.report()["quality"]["poor"] is True and r.status == "converged"
+    assert mkgrid.solve("1 + x", n=8).report()["quality"]["poor"] is False
 
 
 def test_cli_mesh_file_inside_a_new_out_folder(tmp_path, capsys):

@@ -476,7 +476,7 @@ def test_samples_3d_and_default_resolution():
     (np.array([[0, 0], [1, 0], [0, 1], [1, 1.0]]), np.array([1, 0, 1, 1.0]), {}, ["values", "<= 0", "row 1"]),
     (np.array([[0, 0], [1, 0], [0, 1], [1, 1.0]]), np.ones(4), {"resolution": 1}, ["resolution"]),
     (np.array([[0, 0], [1, 0], [0, 1], [1, 1.0]]), np.ones(4), {"resolution": 10**6},
-     ["resolution (1000000, 1000000)", "1e+12 samples", "TiB", "smaller resolution"]),
+     ["resolution (1000000, 1000000)", "1e+12 samples", "TiB", "reduce resolution"]),
     (np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0.0], [0.5, 0.2, 0]]), np.ones(5),
      {"box": ((0, 1), (0, 1), (0, 1))}, ["degenerate", "plane", "no volume"]),
 ])

@@ -26,7 +26,8 @@ Codes 4-10 are :data:`mkgrid.EXIT_CODES`: the outputs are still written and
 one stderr line gives the status and the solver's message.  Bad input and a
 solve interrupted before it returns leave the output folder as it was; a
 write that fails (1) or is interrupted (130, 143) leaves no temporary file, no
-``report.json`` and none of mkgrid's files (:func:`mkgrid.io.write_outputs`).
+``report.json``, none of mkgrid's files (:func:`mkgrid.io.write_outputs`) and
+none of the run's ``--mesh`` files.
 """
 
 from __future__ import annotations

@@ -470,7 +470,7 @@ class Density:
                 # the size first: a small call, the common case, pays one comparison
                 if views and views[0].size >= _pointwise.THRESHOLD and self.thread_safe and shape is not None:
                     return self._chunked(views)
-                vals = np.asarray(self.function(*views), dtype=float)
+                vals = _real(self.function(*views), self.name)
             if shape is not None and vals.shape == shape:  # the common case, without broadcasting's overhead
                 return self.scale * vals
             if shape is None:
@@ -499,7 +499,7 @@ class Density:
         function, scale = self.function, self.scale
 
         def task(start: int, stop: int) -> None:
-            vals = np.asarray(function(*(f[start:stop] for f in flat)), dtype=float)
+            vals = _real(function(*(f[start:stop] for f in flat)), self.name)
             np.multiply(scale, vals, out=out[start:stop])
 
         _pointwise.map_chunks(task, out.size, workers=_pointwise.threads())
@@ -669,6 +669,16 @@ def _as_density(density, dim: int) -> Density:
         f"density must be an example number, an expression string, a callable rho'(x, y[, z]), an array of samples "
         f"or a Density, got {_short(density)}"
     )
+
+
+def _real(values, name: str) -> np.ndarray:
+    """A density function's values as floats; complex values are refused (NumPy would drop the imaginary part
+    with only a ComplexWarning)."""
+    out = np.asarray(values)
+    if np.iscomplexobj(out):
+        raise InputError(f"density {name!r} returned complex values (dtype {out.dtype}); a density is real: pass "
+                         f"its real part or modulus")
+    return np.asarray(out, dtype=float)
 
 
 def _short(value) -> str:

@@ -165,7 +165,8 @@ def equidistribution_error(jacobian: np.ndarray, target: np.ndarray, spacing=Non
     r"""Equidistribution error (4.5), :math:`(\sum |J_{num}-J'|^2 h^d)^{1/n}` (:math:`h^d` the cell volume)."""
     d = jacobian.ndim
     h = 1.0 / np.array(jacobian.shape, dtype=float) if spacing is None else np.asarray(spacing, dtype=float)
-    return float((np.sum((jacobian - target) ** 2) * np.prod(np.broadcast_to(h, (d,)))) ** (1.0 / d))
+    with np.errstate(over="ignore"):  # a failed solve's wild grid: the error is then inf, and reported so
+        return float((np.sum((jacobian - target) ** 2) * np.prod(np.broadcast_to(h, (d,)))) ** (1.0 / d))
 
 
 @dataclass(frozen=True)

@@ -157,7 +157,11 @@ class DirectSolver:
                     log.info("band LU refused a pivot or grew (%d unknowns): SuperLU instead", A.shape[0])
         reuse = None
         if lu is None:
-            lu = spla.splu(sp.csc_matrix(matrix), permc_spec="COLAMD")
+            try:
+                lu = spla.splu(sp.csc_matrix(matrix), permc_spec="COLAMD")
+            except RuntimeError as exc:  # SuperLU: "Factor is exactly singular" (a Newton matrix of a wild iterate)
+                self.stats.failures += 1
+                raise LinearSolverError(f"the LU factorisation failed ({exc})") from None
         else:
             reuse = int(lu.n * (lu.kl + 1) * (lu.ku + 1) // BAND_REUSE_WORK)
         self.stats.setups += 1

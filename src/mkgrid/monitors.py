@@ -45,7 +45,9 @@ from .errors import InputError
 from .grid import as_box
 from .sources import (
     TensorSpline,
+    _check_lattice_memory,
     _check_smooth,
+    _check_smooth_width,
     _lattice_array,
     from_array,
     scattered_to_lattice,
@@ -99,10 +101,13 @@ def _lattice_shape(samples, box) -> tuple[int, ...]:
     if not ok:
         raise InputError(f"samples must be an integer >= 3 (lattice samples per axis) or one per axis, got {samples!r}")
     if len(items) == d:
-        return tuple(int(m) for m in items)
-    m = int(items[0])
-    shortest = min(lengths)
-    return tuple(int(round((m - 1) * L / shortest)) + 1 for L in lengths)
+        shape = tuple(int(m) for m in items)
+    else:
+        m = int(items[0])
+        shortest = min(lengths)
+        shape = tuple(int(round((m - 1) * L / shortest)) + 1 for L in lengths)
+    _check_lattice_memory(shape, name="samples")
+    return shape
 
 
 def _lattice(box, shape) -> list[np.ndarray]:
@@ -122,8 +127,11 @@ def _formula_samples(fn, label: str, box, shape) -> np.ndarray:
         views.append(c)
     try:
         with np.errstate(all="ignore"):
-            values = np.asarray(fn(*views), dtype=float)
-        values = np.broadcast_to(values, coords[0].shape).astype(float)
+            values = np.asarray(fn(*views))
+        if np.iscomplexobj(values):
+            raise InputError(f"f {label!r} returned complex values (dtype {values.dtype}); a monitor needs a real "
+                             f"f: pass its real part, modulus or phase")
+        values = np.broadcast_to(np.asarray(values, dtype=float), coords[0].shape).astype(float)
     except InputError:
         raise
     except Exception as exc:  # a user's callable: its failure is bad input, in one line
@@ -259,6 +267,7 @@ def _monitor(kind, f, *, alpha, smooth, share, samples, box, dim) -> Density:
     values, box, label = _samples_of(f, samples=samples, box=box, dim=dim)
     shape = values.shape
     sigma = _check_smooth(default_smooth(shape) if smooth is None else smooth, values.ndim)
+    _check_smooth_width(sigma, shape)
     form, what = _FORMS[kind]
     name = f"{kind} monitor of {label}"
     volume = float(np.prod([hi - lo for lo, hi in box]))

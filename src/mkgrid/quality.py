@@ -275,7 +275,9 @@ class CellQuality:
         """The summary as plain Python numbers (for ``report.json``)."""
         return {"min_angle": self.min_angle, "max_angle": self.max_angle, "max_aspect_ratio": self.max_aspect_ratio,
                 "max_skewness": self.max_skewness, "inverted_cells": self.inverted_cells,
-                "small_angle_cells": self.small_angle_cells}
+                "small_angle_cells": self.small_angle_cells,
+                # the flag of the PoorQualityWarning, so that a report read alone does not make the grid look fine
+                "poor": bool(self.min_angle < SMALL_ANGLE)}
 
 
 def _grid_quality_numpy(v: np.ndarray):
@@ -532,7 +534,8 @@ class ElementQuality:
         return {"elements": self.cells, "cell_types": list(self.cell_types), "min_angle": self.min_angle,
                 "max_angle": self.max_angle, "max_skewness": self.max_skewness,
                 "inverted_elements": self.inverted_elements, "small_angle_cells": self.small_angle_cells,
-                "min_measure": float(m.min()), "max_measure": float(m.max()), "total_measure": float(m.sum()),
+                "poor": bool(self.min_angle < SMALL_ANGLE), "min_measure": float(m.min()),
+                "max_measure": float(m.max()), "total_measure": float(m.sum()),
                 "spread": self.spread}
 
 

@@ -813,7 +813,7 @@ def _resolution(resolution, box) -> tuple[int, ...]:
     return tuple(int(r) for r in items) * (d if len(items) == 1 else 1)
 
 
-def _check_lattice_memory(shape: tuple[int, ...]) -> None:
+def _check_lattice_memory(shape: tuple[int, ...], name: str = "resolution") -> None:
     """Refuse a resampling lattice that does not fit in memory (:func:`mkgrid.resources.memory_budget`): its
     coordinates, their stack and the interpolated values take about ``2d + 4`` floats per sample."""
     from .resources import format_bytes, memory_budget
@@ -822,8 +822,8 @@ def _check_lattice_memory(shape: tuple[int, ...]) -> None:
     need = samples * 8 * (2 * len(shape) + 4)
     budget, source = memory_budget()
     if budget is not None and need > budget:
-        raise InputError(f"resolution {tuple(shape)} is a lattice of {samples:.3g} samples, which needs about "
-                         f"{format_bytes(need)}; {format_bytes(budget)} {source}: give a smaller resolution")
+        raise InputError(f"{name} {tuple(shape)} is a lattice of {samples:.3g} samples, which needs about "
+                         f"{format_bytes(need)}; {format_bytes(budget)} {source}: reduce {name}")
 
 
 def scattered_to_lattice(points, values, *, box=None, resolution=None) -> tuple[np.ndarray, tuple]:

@@ -155,8 +155,9 @@ def _estimate(grid: Grid, density: Density, opts, timer: Timer, levels: list, fi
     """The error estimate from the level N/2 (:mod:`~mkgrid.solvers.estimate`), solved for it if the solve left none.
 
     Every axis is halved (``N_k // 2``); where that grid's solve fails (a
-    problem too coarse for it), ``N_k // 2 + 1`` is tried; ``None`` if neither
-    converges or some axis has fewer than 4 cells.
+    problem too coarse for it), or an axis would have fewer than 2 cells,
+    ``N_k // 2 + 1`` is tried; ``None`` if neither converges or exists (an
+    axis of 2 cells: the smallest coarser grid has 2 cells per axis).
     """
     solved = {g.cells: out for g, out in levels if out.converged}
     # for Algorithm 1, the same (point-value) discretisation solved by Newton
@@ -184,9 +185,11 @@ def _usable(out, st, diagnostics) -> tuple[Status, str]:
     if not (np.all(np.isfinite(st.vertices)) and np.all(np.isfinite(st.value))):
         return Status.DIVERGED, f"{out.message}, but the grid has non-finite vertices"
     if diagnostics.tangled_cells:
+        outside = diagnostics.outside_vertices
+        also = f" and {outside} vertices lie outside the box" if outside else ""
         return Status.TANGLED, (f"{out.message}, but {diagnostics.tangled_cells} cells are tangled (smallest corner "
-                                f"Jacobian {diagnostics.min_corner_jacobian:.3g}): the grid is not usable; a smoother "
-                                f"density or a larger n may help")
+                                f"Jacobian {diagnostics.min_corner_jacobian:.3g}){also}: the grid is not usable; a "
+                                f"smoother density or a larger n may help")
     if diagnostics.outside_vertices:
         return Status.LEFT_BOX, f"{out.message}, but {diagnostics.outside_vertices} vertices lie outside the box"
     return status, out.message
@@ -201,6 +204,8 @@ def _dimension(density, n, box) -> int:
     if box is not None and hasattr(box, "__len__"):
         return len(box)
     if not isinstance(n, (int, np.integer)) and hasattr(n, "__len__"):
+        if len(n) not in (2, 3):
+            raise InputError(f"n must be one integer or one per axis (2 or 3 of them), got n={n!r}")
         return len(n)
     if isinstance(density, (int, np.integer)) and not isinstance(density, bool):
         from ..examples import example
@@ -441,7 +446,7 @@ def _result(grid: Grid, method: str, opts, unit: Density, out, solver, coarse_hi
     if quality is not None and not diagnostics.tangled_cells:  # a tangled grid has its own status
         from ..quality import warn_if_poor
 
-        warn_if_poor(quality, stacklevel=stacklevel)
+        warn_if_poor(quality, stacklevel=stacklevel + 1)  # one frame deeper than the warning above
     return result
 
 

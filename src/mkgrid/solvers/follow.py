@@ -50,10 +50,12 @@ from dataclasses import replace
 
 import numpy as np
 
+from ..density import Density, _short
 from ..errors import InputError
-from ..grid import refine_cubic
+from ..grid import Grid, refine_cubic
 from .driver import (
     _bind,
+    _dimension,
     _estimate_tol,
     _nested_solve,
     _normalised,
@@ -65,6 +67,7 @@ from .driver import (
     linear_solver,
 )
 from .estimate import estimate_error
+from .options import make_options
 from .problem import Timer
 from .result import GridResult
 
@@ -121,7 +124,21 @@ def follow(densities: Iterable, *, n=80, dim: int | None = None, box=None, metho
     if method not in ("newton", "policy"):
         raise InputError(f"follow supports method 'newton' or 'policy', got {method!r} (Algorithm 1 has no warm "
                          f"start)")
-    frames = iter(densities)
+    if isinstance(densities, (str, bytes, Density)) or not isinstance(densities, Iterable):
+        what = "one expression string" if isinstance(densities, (str, bytes)) else _short(densities)
+        raise InputError(f"densities must be an iterable of densities, one per frame, got {what}; for one "
+                         f"density use solve, or pass a list")
+    if not isinstance(extrapolate, bool):
+        raise InputError(f"extrapolate must be True or False, got {extrapolate!r}")
+    # the arguments checked now, not at the first frame (a generator runs nothing before it is iterated): the
+    # dimension the first frame may still decide only changes the memory check, which runs with the first frame
+    Grid(n, _dimension(None, n, box) if dim is None else dim, box)
+    make_options(method, options)
+    return _frames(iter(densities), n=n, dim=dim, box=box, method=method, extrapolate=extrapolate, options=options)
+
+
+def _frames(frames: Iterator, *, n, dim, box, method: str, extrapolate: bool, options: dict) -> Iterator[GridResult]:
+    """The generator of :func:`follow`, its arguments checked."""
     try:
         first = next(frames)
     except StopIteration:

@@ -9,10 +9,10 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..averaging import GRADIENT_STEP, DualCellAverage, extended_density, extended_gradient
+from ..averaging import GRADIENT_STEP, DualCellAverage, _all_inside, _bounds, extended_density, extended_gradient
 from ..controls import ControlField, optimal_controls
 from ..density import Density
-from ..grid import Grid, axis_scales
+from ..grid import Grid, axis_scales, reflect_into_box
 from ..stencils import gradient, monotone_violations, pattern, second_differences
 
 try:  # the compiled, serial evaluation (mkgrid._evaluate) where numba is installed
@@ -124,7 +124,7 @@ class Problem:
         ok = _evaluate.positive(rho) if _evaluate is not None and rho.flags.c_contiguous and rho.dtype == np.float64 \
             else np.all(np.isfinite(rho) & (rho > 0))
         if not ok:
-            self.density.check_values(rho, vertices, " (near a moved vertex)")
+            self._not_positive(rho, vertices, dual)
         f = 1.0 / rho
         if _evaluate is not None:
             # the field's Hessian is not kept (nothing reads it: 72 bytes per vertex and evaluation in 3-D)
@@ -133,6 +133,32 @@ class Problem:
             field = optimal_controls(diag, cp, cm, f)
         self.timer.controls += time.perf_counter() - t
         return State(v, vertices, field, rho, dual)
+
+    def _not_positive(self, rho: np.ndarray, vertices: np.ndarray, dual) -> None:
+        """Raise for a density at the moved vertices that is not finite and positive: whose fault it is.
+
+        Where the density itself, at the vertices reflected into the box, is finite and positive, the dual-cell
+        mean of the iterate failed (its Gauss points lie where the iterate's Hessian sends them: a diverging Newton
+        step leaves vertices 10^8 box lengths away, and means of values 10^40 apart that cancel): the iterate is
+        taken to be at fault, and :class:`NonFiniteIterate` lets the line search shorten the step (measured,
+        ``exp(-r^2/0.005)`` at 32^2 and ``exp(100 x)``: an InputError "not positive ... value 0.0" before, a
+        converged grid and a ``stagnated`` status now).  A density that is not positive only at a Gauss point,
+        between the points of the lattice checked at the start, then ends with a solver status rather than an
+        error.  Else the density is not positive at a vertex's point of its box: an
+        :class:`~mkgrid.errors.InputError` names that point (in the box).
+        """
+        lower, upper = _bounds(self.density)
+        points = vertices if _all_inside(vertices, lower, upper) else reflect_into_box(vertices, lower, upper)
+        point = rho
+        if dual is not None and dual.screened.size:
+            point = rho.copy()
+            point.reshape(-1)[dual.screened] = dual.centre  # the point values the mean was blended with
+        with np.errstate(invalid="ignore"):
+            bad = ~(np.isfinite(point) & (point > 0))
+        if not bad.any():
+            raise NonFiniteIterate("the dual-cell density of the iterate is not positive (its moved vertices "
+                                   f"reach {float(np.max(np.abs(vertices))):.3g}): the step diverged")
+        self.density.check_values(point, points, " (near a moved vertex)")
 
     def _differences(self, v: np.ndarray):
         """Moved vertices and the second differences of ``v`` (:func:`~mkgrid.stencils.gradient`,
@@ -158,7 +184,8 @@ class Problem:
         as ``(rows, C at those rows)``: it vanishes wherever the point value is used.
         """
         grid = self.grid
-        weight = state.field.source / grid.dim / state.rho
+        with np.errstate(over="ignore"):  # a density of 1e-300 at a vertex: the step is then not finite, and said so
+            weight = state.field.source / grid.dim / state.rho
         if self.averager is not None and state.dual.weights is not None:
             beta, c = self.averager.drift(state.vertices, state.dual, weight, self._normal)
             return beta.reshape(grid.shape + (grid.dim,)), (state.dual.screened, c)

@@ -65,8 +65,9 @@ class GridResult:
     estimate : ErrorEstimate or None
         The a posteriori estimate of the maximum vertex error
         (:attr:`estimated_error`, :mod:`~mkgrid.solvers.estimate`); ``None``
-        when the discrete system was not solved, for ``n < 4``, or when no
-        coarser grid could be solved for it.
+        when the discrete system was not solved, where an axis has 2 cells
+        (no coarser grid of at least 2), or when no coarser grid could be
+        solved for it.
     continuation_steps : int
         Steps of continuation in the density taken on all levels together
         (0 where Newton's method converged from its initial guess).
