@@ -378,6 +378,14 @@ def test_colour_16_bit_and_tiff(tmp_path):
     floats = np.array([[0.5, 2.0], [1.0, 0.25]], dtype=np.float32)
     Image.fromarray(floats).save(tmp_path / "float.tif")
     assert np.allclose(load_array_file(tmp_path / "float.tif"), floats[::-1].T / 2.0)  # scaled by the maximum
+    unit = np.array([[0.5, 0.75], [1.0, 0.25]], dtype=np.float32)
+    Image.fromarray(unit).save(tmp_path / "unit.tif")
+    assert np.allclose(load_array_file(tmp_path / "unit.tif"), unit[::-1].T)  # already grey levels in [0, 1]
+    levels = np.array([[20, 200], [100, 0]], dtype=np.int32)  # below full scale: not divided by its maximum
+    for name, data, scale in (("i8.tif", levels, 255.0), ("i16.tif", levels * 200, 65535.0)):
+        Image.fromarray(data, mode="I").save(tmp_path / name)
+        # as 8- and 16-bit files are: the full scale of the bit depth, not the image's maximum
+        assert np.allclose(load_array_file(tmp_path / name), data[::-1].T / scale)
     jpeg = load_array_file(write(tmp_path / "grey.jpg", np.full((16, 16), 128, dtype=np.uint8)))
     assert np.allclose(jpeg, 128 / 255, atol=0.02)
     assert from_image(tmp_path / "rgb.png").dim == 2

@@ -658,8 +658,12 @@ def _grey_levels(image) -> np.ndarray:
         arr = np.asarray(image, dtype=float)
         finite = np.isfinite(arr)  # NaN or infinite pixels stay so, for _read_image to name them
         top = float(np.max(np.abs(arr[finite]))) if finite.any() else 0.0
-        if mode == "I" and top <= 65535.0 and top > 255.0:
-            top = 65535.0  # a 16-bit image that Pillow opened as 32-bit integers
+        # the full scale of the bit depth the values fit, as for 8- and 16-bit modes (the same levels give the same
+        # density whatever the container); beyond it, or for floats above 1, the image's own maximum
+        if mode == "I" and top <= 65535.0:
+            top = 255.0 if top <= 255.0 else 65535.0  # 8- or 16-bit levels that Pillow opened as 32-bit integers
+        elif mode == "F" and top <= 1.0:
+            top = 1.0  # grey levels already in [0, 1]
         return arr / top if top > 0 else arr
     if mode in ("1", "L"):
         return np.asarray(image.convert("L"), dtype=float) / 255.0
