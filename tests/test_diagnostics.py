@@ -3,9 +3,18 @@
 import numpy as np
 import pytest
 
+import mkgrid
 from mkgrid.density import Density
-from mkgrid.diagnostics import cell_centres, cell_jacobian, diagnose, equidistribution_error, global_displacement
+from mkgrid.diagnostics import (
+    cell_centres,
+    cell_jacobian,
+    cell_mass_error,
+    diagnose,
+    equidistribution_error,
+    global_displacement,
+)
 from mkgrid.grid import Grid
+from mkgrid.solvers.result import MASS_UNRESOLVED
 
 
 @pytest.mark.parametrize("dim,n", [(2, 5), (3, 4)])
@@ -128,3 +137,61 @@ def test_diagnose_identity_and_tangled():
 def test_cell_centres_mean_of_corners():
     g = Grid(3, 3)
     assert np.allclose(cell_centres(g.points), g.cell_centres)
+
+
+# -- cell_mass_error -------------------------------------------------------------------------------------------
+
+
+def _sheared(n, dim):
+    """A grid of the unit box moved by an affine map of itself and a smooth interior bulge (faces kept)."""
+    g = Grid(n, dim)
+    V = g.points.copy()
+    bump = np.prod(np.sin(np.pi * V), axis=-1)[..., None]
+    return V + 0.04 * bump * np.arange(1, dim + 1) / dim
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_cell_mass_error_exact_for_cubic_densities_on_affine_cells(dim):
+    # 2-point Gauss per axis integrates cubics exactly on the reference cell; on the identity grid the map is
+    # affine, so a cubic density's integral is exact: int_0^1 (1 + x^3 + y^2 (+ z)) = 1 + 1/4 + 1/3 (+ 1/2)
+    V = Grid(6, dim).points
+
+    def rho(p):
+        return 1.0 + p[..., 0] ** 3 + p[..., 1] ** 2 + (p[..., 2] if dim == 3 else 0.0)
+
+    exact = 1.0 + 0.25 + 1.0 / 3.0 + (0.5 if dim == 3 else 0.0)
+    for compiled in (False, True):
+        assert abs(cell_mass_error(V, rho, exact, compiled=compiled)) < 1e-14
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_cell_mass_error_compiled_equals_numpy_and_converges_at_fourth_order(dim):
+    def rho(p):
+        return 1.0 + 0.5 * np.cos(3 * p[..., 0]) * np.exp(p[..., 1])
+
+    # the moved cells tile the unit box: the exact sum is the density's integral over it
+    exact = 1.0 + 0.5 * (np.sin(3.0) / 3.0) * (np.e - 1.0)
+    ns = [4, 8, 16] if dim == 3 else [8, 16, 32, 64]
+    errors = []
+    for n in ns:
+        V = _sheared(n, dim)
+        a = cell_mass_error(V, rho, exact, compiled=False)
+        b = cell_mass_error(V, rho, exact, compiled=True)
+        assert abs(a - b) < 1e-13
+        errors.append(abs(a))
+    order = -np.polyfit(np.log(ns), np.log(errors), 1)[0]
+    assert 3.6 < order < 4.4, (errors, order)
+
+
+def test_a_peak_between_the_quadrature_points_is_under_resolved():
+    # 3 % of the mass in a peak a seventh of a cell wide at 16^2: the grid of half the cells misses it too, so
+    # the estimate is tiny; the cells' quadrature misses the peak's mass, and the result says under-resolved
+    expr = "1 + 1e2*exp(-((x-0.513)**2 + (y-0.471)**2)/1e-4)"
+    with pytest.warns(mkgrid.UnderResolvedWarning, match=r"Gauss quadrature of the density is off by 0\.02"):
+        r = mkgrid.solve(expr, n=16)
+    assert r.converged and r.estimated_error < 1e-3 * r.grid.cell_size
+    assert r.cell_mass_error < -MASS_UNRESOLVED and r.under_resolved
+    assert r.report()["cell_mass_error"] == r.cell_mass_error and r.report()["under_resolved"] is True
+    # resolved: the same peak at 64^2 (its quadrature error far below the threshold)
+    fine = mkgrid.solve(expr, n=64)
+    assert abs(fine.cell_mass_error) < 1e-3

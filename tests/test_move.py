@@ -198,3 +198,45 @@ def test_cli_move_unreadable_mesh(tmp_path, capsys):
     code = main(["move", str(tmp_path / "nope.vtu"), "--density", "1", "--out", str(tmp_path / "o.vtu")])
     err = capsys.readouterr().err
     assert code == 1 and "nope.vtu" in err and err.count("\n") == 1
+
+
+def test_a_solve_whose_grid_left_the_box_moves_nothing(tmp_path, capsys):
+    # a corner peak at 8^2: the solve ends tangled with vertices outside the box, so there is no map to move by
+    density = "1 + 1e3*exp(-((x-0.01)**2+(y-0.01)**2)/0.0001)"
+    with pytest.raises(RefusedOutputError, match=r"the solve ended tangled \(exit 9\) with \d+ vertices outside"):
+        move_mesh(_unstructured(), density, n=8)
+    src = save_mesh(_unstructured(), tmp_path / "in.vtu")
+    code = main(["move", str(src), "--density", density, "--n", "8", "--out", str(tmp_path / "o.vtu")])
+    err = capsys.readouterr().err
+    assert code == 3 and "defines no map of the box" in err and err.count("\n") == 1
+    assert list(tmp_path.iterdir()) == [src]
+
+
+def test_an_element_degenerate_before_is_not_counted_as_inverted_by_the_move():
+    mesh = _unstructured()
+    P = mesh.points.copy()
+    tri = mesh.cells[0].data.copy()
+    a, b = tri[0, 0], tri[0, 1]
+    # a zero-area triangle: three collinear points already in the input (one new point between two others)
+    P = np.vstack([P, 0.5 * (P[a] + P[b])])
+    tri = np.vstack([tri, [a, b, len(P) - 1]])
+    degenerate = meshio.Mesh(P, [("triangle", tri)])
+    moved = move_mesh(degenerate, "1 + 5*exp(-((x-0.5)**2 + (y-0.5)**2)/0.05)", n=16)
+    measure = np.abs(moved.before.measure)
+    assert measure[-1] < 1e-12 * np.median(measure)  # degenerate before (to rounding)
+    assert moved.inverted == 0 and not moved.refused
+
+
+def test_cli_move_report_folder_is_refused_before_any_work(tmp_path, capsys):
+    src = save_mesh(_unstructured(), tmp_path / "in.vtu")
+    (tmp_path / "rep").mkdir()
+    code = main(["move", str(src), "--density", "1", "--out", str(tmp_path / "o.vtu"), "--report",
+                 str(tmp_path / "rep")])
+    err = capsys.readouterr().err
+    assert code == 1 and "--report" in err and "is a folder" in err and err.count("\n") == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.vtu", "rep"]
+
+
+def test_a_mesh_with_no_points_is_named():
+    with pytest.raises(InputError, match="mesh has no points"):
+        move_mesh(meshio.Mesh(np.zeros((0, 2)), [("triangle", np.zeros((0, 3), dtype=int))]), "1", n=8)

@@ -136,7 +136,8 @@ def test_cli_failed_mesh_write_leaves_no_report_and_no_files(tmp_path, capsys, m
 
 
 @pytest.mark.parametrize("name, message", [("grid.stl", "unknown mesh file suffix '.stl'"),
-                                           ("missing/grid.vtu", "does not exist")])
+                                           ("missing/grid.vtu", "does not exist"),
+                                           ("o/grid.vtk", "is the run's own grid.vtk in --out")])
 def test_cli_bad_mesh_paths_are_refused_before_solving(tmp_path, capsys, name, message):
     out = tmp_path / "o"
     code = main(["solve", "--density", "1 + x", "--n", "8", "--out", str(out), "--mesh", str(tmp_path / name)])

@@ -508,3 +508,8 @@ def test_a_chord_step_that_falls_short_is_followed_by_a_newton_step(monkeypatch)
     assert flags[0] is False and all(flags[1::2]) and not any(flags[2::2])  # Newton, chord, Newton, chord, ...
     assert r.converged and r.history[-1].residual_max <= 1e-8
     assert np.max(np.abs(r.vertices - ref.vertices)) < 1e-3 * ref.estimate.error
+
+
+def test_initial_potential_that_is_no_array_is_named():
+    with pytest.raises(InputError, match=r"initial_potential must be an array of real numbers shaped \(9, 9\)"):
+        mkgrid.solve("1 + x", n=8, initial_potential="x")

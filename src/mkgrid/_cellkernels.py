@@ -467,6 +467,81 @@ def refine_one_sided(w: np.ndarray, axes: int) -> np.ndarray:
     return out
 
 
+@njit(**_JIT)
+def _gauss_cells_2d(v, g, points, det):
+    """The 4 Gauss points of every cell of slab ``v`` (``(m + 1, n + 1, 2)``) under its bilinear map, and the map's
+    Jacobian determinant there: ``points[q, i, j]``, ``det[q, i, j]`` (q = 2 a + b for the nodes ``g[a], g[b]``)."""
+    for i in range(v.shape[0] - 1):
+        for j in range(v.shape[1] - 1):
+            for a in range(2):
+                s = g[a]
+                for b in range(2):
+                    t = g[b]
+                    q = 2 * a + b
+                    for k in range(2):
+                        c00, c10, c01, c11 = v[i, j, k], v[i + 1, j, k], v[i, j + 1, k], v[i + 1, j + 1, k]
+                        points[q, i, j, k] = (1 - s) * (1 - t) * c00 + s * (1 - t) * c10 + (1 - s) * t * c01 \
+                            + s * t * c11
+                    xs = (1 - t) * (v[i + 1, j, 0] - v[i, j, 0]) + t * (v[i + 1, j + 1, 0] - v[i, j + 1, 0])
+                    ys = (1 - t) * (v[i + 1, j, 1] - v[i, j, 1]) + t * (v[i + 1, j + 1, 1] - v[i, j + 1, 1])
+                    xt = (1 - s) * (v[i, j + 1, 0] - v[i, j, 0]) + s * (v[i + 1, j + 1, 0] - v[i + 1, j, 0])
+                    yt = (1 - s) * (v[i, j + 1, 1] - v[i, j, 1]) + s * (v[i + 1, j + 1, 1] - v[i + 1, j, 1])
+                    det[q, i, j] = xs * yt - ys * xt
+
+
+@njit(**_JIT)
+def _gauss_cells_3d(v, g, points, det):
+    """:func:`_gauss_cells_2d` for a slab of hexahedra under their trilinear maps (8 points, q = 4 a + 2 b + c)."""
+    w = np.empty(8)
+    dw = np.empty((3, 8))
+    for i in range(v.shape[0] - 1):
+        for j in range(v.shape[1] - 1):
+            for l in range(v.shape[2] - 1):
+                for a in range(2):
+                    for b in range(2):
+                        for c in range(2):
+                            xi = (g[a], g[b], g[c])
+                            q = 4 * a + 2 * b + c
+                            for o in range(8):
+                                f = ((o >> 2) & 1, (o >> 1) & 1, o & 1)
+                                p = 1.0
+                                for k in range(3):
+                                    p *= xi[k] if f[k] else 1.0 - xi[k]
+                                w[o] = p
+                                for k in range(3):
+                                    p = 1.0 if f[k] else -1.0
+                                    for m in range(3):
+                                        if m != k:
+                                            p *= xi[m] if f[m] else 1.0 - xi[m]
+                                    dw[k, o] = p
+                            J = np.zeros((3, 3))
+                            for k in range(3):
+                                x = 0.0
+                                for o in range(8):
+                                    x += w[o] * v[i + ((o >> 2) & 1), j + ((o >> 1) & 1), l + (o & 1), k]
+                                points[q, i, j, l, k] = x
+                                for m in range(3):
+                                    y = 0.0
+                                    for o in range(8):
+                                        y += dw[m, o] * v[i + ((o >> 2) & 1), j + ((o >> 1) & 1), l + (o & 1), k]
+                                    J[k, m] = y
+                            det[q, i, j, l] = J[0, 0] * (J[1, 1] * J[2, 2] - J[1, 2] * J[2, 1]) \
+                                - J[0, 1] * (J[1, 0] * J[2, 2] - J[1, 2] * J[2, 0]) \
+                                + J[0, 2] * (J[1, 0] * J[2, 1] - J[1, 1] * J[2, 0])
+
+
+def gauss_cells(v: np.ndarray, nodes) -> tuple[np.ndarray, np.ndarray]:
+    """The compiled Gauss points and Jacobian determinants of :func:`mkgrid.diagnostics.cell_mass_error` for a slab
+    of cells ``v`` (vertices ``(m + 1, ..., d)``) and the two 1-D nodes ``nodes``: ``(points, det)`` shaped
+    ``(2^d, m, ..., d)`` and ``(2^d, m, ...)``, the points in the order of ``itertools.product(nodes, repeat=d)``."""
+    v = np.ascontiguousarray(v, dtype=np.float64)
+    d = v.shape[-1]
+    cells = tuple(m - 1 for m in v.shape[:-1])
+    points, det = np.empty((2**d,) + cells + (d,)), np.empty((2**d,) + cells)
+    (_gauss_cells_2d if d == 2 else _gauss_cells_3d)(v, np.asarray(nodes, dtype=np.float64), points, det)
+    return points, det
+
+
 def warm_up() -> None:
     """Load (or compile) every kernel on a one-cell grid."""
     for d in (2, 3):
@@ -480,3 +555,5 @@ def warm_up() -> None:
     for d in (2, 3):
         count_nonmonotone(np.broadcast_to(np.eye(d), (2, d, d)).copy(), np.ones((d, d)), True, 1e-10)
     refine_one_sided(np.zeros((4, 4, 2)), 2)
+    for d in (2, 3):
+        gauss_cells(np.stack(np.meshgrid(*([np.array([0.0, 1.0])] * d), indexing="ij"), axis=-1), (0.25, 0.75))

@@ -326,12 +326,18 @@ def _write_all(result, args) -> list:
     return files + written
 
 
-def _check_mesh_paths(paths: list[Path]) -> None:
-    """Refuse unknown mesh suffixes and missing folders before any solve work."""
+def _check_mesh_paths(paths: list[Path], out: Path | None = None) -> None:
+    """Refuse unknown mesh suffixes, missing folders and a path of the run's own output files before any solve
+    work."""
+    from .io import OUTPUT_FILES
     from .meshes import check_mesh_path
 
+    own = {(Path(out) / name).resolve() for name in OUTPUT_FILES} if out is not None else set()
     for path in paths:
         check_mesh_path(path)
+        if Path(path).resolve() in own:
+            raise InputError(f"--mesh {str(path)!r} is the run's own {Path(path).name} in --out; choose another "
+                             f"name")
 
 
 def _print_summary(result, label: str, files: list) -> None:
@@ -367,7 +373,7 @@ def _solve(args) -> int:
     created = _prepare_out(args.out)
     try:
         if args.mesh:  # after --out exists: a mesh may go into it
-            _check_mesh_paths(args.mesh)
+            _check_mesh_paths(args.mesh, args.out)
         result = solve(density, n=args.n, dim=dim, box=args.box, method=args.method, **options)
         _check_signals()
         files = _write_all(result, args)
@@ -407,7 +413,7 @@ def _solve_distributed(args) -> int:
         try:
             created = _prepare_out(args.out)
             if args.mesh:
-                _check_mesh_paths(args.mesh)
+                _check_mesh_paths(args.mesh, args.out)
         except InputError as e:
             error = str(e)
     error = comm.bcast(error, root=0)
@@ -471,6 +477,8 @@ def _move(args) -> int:
     check_mesh_path(args.out, name="--out")
     if args.report is not None and not args.report.parent.is_dir():
         raise InputError(f"--report {str(args.report)!r}: the folder {str(args.report.parent)!r} does not exist")
+    if args.report is not None and args.report.is_dir():
+        raise InputError(f"--report {str(args.report)!r} is a folder: give the report's file name")
     moved = move_mesh(args.mesh, density, n=args.n, box=args.box, allow_inverted=args.allow_inverted)
     _check_signals()
     g = moved.grid_result
@@ -480,7 +488,14 @@ def _move(args) -> int:
                                  f"written: use a smoother density or --allow-inverted")
     moved.save(args.out)
     if args.report is not None:
-        _write_text(args.report, json.dumps(json_safe(moved.report()), indent=2) + "\n")
+        try:
+            _write_text(args.report, json.dumps(json_safe(moved.report()), indent=2) + "\n")
+        except BaseException as e:
+            with contextlib.suppress(OSError):  # no moved mesh without its report
+                args.out.unlink(missing_ok=True)
+            if isinstance(e, OSError):
+                raise InputError(f"cannot write --report {str(args.report)!r}: {e.strerror or e}") from None
+            raise
     if not args.quiet:
         b, a = moved.before, moved.after
         print(f"{PROG}: moved {str(args.mesh)!r} ({len(moved.mesh.points)} points, {a.cells} elements) by the map "

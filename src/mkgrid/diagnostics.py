@@ -35,6 +35,7 @@ vertex array assume the unit box; pass ``spacing`` (or ``box``) otherwise.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from itertools import product
 
@@ -43,7 +44,7 @@ import numpy as np
 from ._optional import available
 from .controls import _det  # closed-form 2x2 / 3x3 determinants: numpy's batched LU is 20x slower
 
-__all__ = ["Diagnostics", "cell_jacobian", "corner_jacobians", "cell_centres", "global_displacement",
+__all__ = ["Diagnostics", "cell_mass_error", "cell_jacobian", "corner_jacobians", "cell_centres", "global_displacement",
            "equidistribution_error", "outside_vertices", "diagnose"]
 
 
@@ -159,6 +160,76 @@ def cell_centres(vertices: np.ndarray) -> np.ndarray:
 def global_displacement(vertices: np.ndarray, reference: np.ndarray, spacing=None) -> float:
     r"""Global displacement (4.1), :math:`\sum \|x'-x\|^2 h^d` over all vertices (:math:`h^d` the cell volume)."""
     return float(np.sum((vertices - reference) ** 2) * np.prod(_spacing(vertices, spacing)))
+
+
+#: cells per slab of :func:`cell_mass_error` (its Gauss points and Jacobians stay a few MB)
+_MASS_SLAB = 1 << 16
+
+
+def cell_mass_error(vertices: np.ndarray, density, volume: float, *, compiled: bool | None = None) -> float:
+    r"""Relative error of the moved cells' tensor Gauss quadrature of ``density``: a test of resolution.
+
+    Parameters
+    ----------
+    vertices : ndarray, shape ``(N_1+1, ..., N_d+1, d)``
+        An untangled grid that tiles its box (boundary vertices on the faces).
+    density : callable
+        :math:`\rho'` at points ``(..., d)`` (a :class:`~mkgrid.density.Density`).
+    volume : float
+        :math:`\int_\Omega \rho'`, the exact mass (the box's volume for the unit-mean density a solve uses).
+    compiled : bool, optional
+        Gauss points and Jacobians by :func:`mkgrid._cellkernels.gauss_cells` (default where numba is
+        installed), else NumPy (the reference; the same values to rounding).
+
+    Returns
+    -------
+    float
+        :math:`\bigl(\sum_c \sum_g w_g\,\rho'(x_c(\xi_g))\,\det Dx_c(\xi_g) - V\bigr) / V` with the multilinear
+        map :math:`x_c` of each cell and the :math:`2^d` Gauss points :math:`\xi_g` of the reference cube.
+
+    Notes
+    -----
+    The cells tile the box, so the exact sum is :math:`V` and the result is the quadrature's error alone:
+    fourth order where the cells resolve :math:`\rho'` (measured 2026-12-14 on converged grids: 3e-5 to 4e-4 for
+    Examples 1-3 and a contrast-100 corner peak at 16^2, 1e-6 to 1e-4 at 32^2 and 64^2), but of the size of the
+    mass a feature holds where it falls between the Gauss points (a peak of 3 % of the mass, a seventh of a cell
+    wide: -2.1e-2 at 16^2, where the estimate from the grid of half the cells, which misses it too, said 2e-5).
+    """
+    d = vertices.shape[-1]
+    g = (0.5 - 0.5 / math.sqrt(3.0), 0.5 + 0.5 / math.sqrt(3.0))
+    subsets = list(product(range(2), repeat=d))  # S as indicator tuples; also the corners o
+    gauss = list(product(g, repeat=d))
+    cells = vertices.shape[0] - 1
+    per = max(1, _MASS_SLAB // max(1, math.prod(m - 1 for m in vertices.shape[1:-1])))
+    total = 0.0
+    if compiled is None:
+        compiled = available("numba")
+    if compiled:
+        from . import _cellkernels
+    for s0 in range(0, cells, per):
+        s1 = min(cells, s0 + per)
+        if compiled:
+            points, det = _cellkernels.gauss_cells(vertices[s0:s1 + 1], g)
+            total += float(np.sum(np.asarray(density(points)) * det)) / 2**d
+            continue
+        C = {o: vertices[(slice(s0 + o[0], s1 + o[0]),) + tuple(slice(o[k], vertices.shape[k] - 1 + o[k])
+                                                                 for k in range(1, d))] for o in subsets}
+        # the multilinear map x(xi) = sum_S c_S prod_{k in S} xi_k, c_S = sum_{T <= S} (-1)^{|S - T|} C_T
+        coef = {S: sum((-1) ** (sum(S) - sum(T)) * C[T] for T in subsets if all(t <= u for t, u in zip(T, S)))
+                for S in subsets}
+        points = np.empty((len(gauss),) + C[subsets[0]].shape)
+        det = np.empty(points.shape[:-1])
+        for q, xi in enumerate(gauss):
+            points[q] = sum(math.prod(xi[k] for k in range(d) if S[k]) * coef[S] for S in subsets)
+            cols = [sum(math.prod(xi[j] for j in range(d) if S[j] and j != k) * coef[S] for S in subsets if S[k])
+                    for k in range(d)]
+            if d == 2:
+                det[q] = cols[0][..., 0] * cols[1][..., 1] - cols[0][..., 1] * cols[1][..., 0]
+            else:
+                det[q] = np.einsum("...i,...i->...", cols[0], np.cross(cols[1], cols[2]))
+        # one call of the density for all Gauss points of the slab
+        total += float(np.sum(np.asarray(density(points)) * det)) / 2**d
+    return (total - volume) / volume
 
 
 def equidistribution_error(jacobian: np.ndarray, target: np.ndarray, spacing=None) -> float:

@@ -166,6 +166,8 @@ def move_mesh(mesh, density_or_result, *, n=None, box=None, allow_inverted: bool
         mesh = read_mesh(mesh)
     d = _dimension(mesh)
     P = np.asarray(mesh.points, dtype=float)
+    if P.ndim != 2 or P.shape[0] == 0:
+        raise InputError(f"mesh has no points (points shaped {P.shape}): nothing to move")
     if P.ndim != 2 or P.shape[1] < d or not np.all(np.isfinite(P)):
         raise InputError(f"mesh points must be finite and shaped (M, {d}) or (M, 3), got shape {P.shape}")
     if d == 2 and P.shape[1] == 3 and np.ptp(P[:, 2]) > 0:
@@ -198,6 +200,12 @@ def move_mesh(mesh, density_or_result, *, n=None, box=None, allow_inverted: bool
 
         result = solve(density_or_result, n=default_cells(x, box) if n is None else n, dim=d, box=box,
                        **solve_options)
+    outside = result.diagnostics.outside_vertices
+    if outside or not np.all(np.isfinite(result.vertices)):
+        # no map of the box to move the points with: refused, like a move that inverts elements
+        raise RefusedOutputError(f"the solve ended {result.status} (exit {result.exit_code}) with {outside} vertices "
+                                 f"outside the box: its grid defines no map of the box, nothing was moved (a larger "
+                                 f"n or a smoother density may help)")
     x = np.clip(x, result.grid.lower, result.grid.upper)
     moved = result.map(x)
     for k in range(d):  # points on a side stay exactly on it (corners: on every side they touch)

@@ -613,17 +613,18 @@ def inverted_count(points_before, points_after, cells) -> int:
     -------
     int
         Elements whose measure after the move is not positive relative to
-        the orientation they had before (an element degenerate before takes
-        the majority orientation of the mesh before).
+        the orientation they had before.  An element degenerate before (zero
+        measure, or below 1e-12 of the median) is not counted: the move did
+        not invert it (:func:`element_quality` reports it before and after).
     """
     before = signed_measures(points_before, cells)
     if np.shape(points_before) != np.shape(points_after):
         raise InputError(f"points_after must be shaped like points_before, {np.shape(points_before)}, "
                          f"got {np.shape(points_after)}")
     after = signed_measures(points_after, cells)
-    ref = np.sign(before)
-    ref[ref == 0] = _majority(before)
-    return int(np.sum(ref * after <= 0))
+    size = np.abs(before)
+    valid = size > 1e-12 * (float(np.median(size)) if size.size else 0.0)
+    return int(np.sum((np.sign(before) * after <= 0) & valid))
 
 
 def warn_if_poor(quality, *, stacklevel: int = 2) -> bool:

@@ -14,7 +14,7 @@ import numpy as np
 
 from .._optional import available
 from ..density import Density, as_density
-from ..diagnostics import diagnose
+from ..diagnostics import cell_mass_error, diagnose
 from ..errors import InputError, UnderResolvedWarning
 from ..grid import Grid, refine_cubic
 from ..linalg import make_linear_solver, preload
@@ -24,7 +24,7 @@ from .estimate import estimate_error
 from .newton import policy_iteration
 from .options import NewtonOptions, default_tol, make_options
 from .problem import Problem, Timer
-from .result import GridResult
+from .result import MASS_UNRESOLVED, GridResult
 from .status import Status
 from .thesis import thesis_algorithm
 
@@ -300,7 +300,11 @@ def _initial_guess(grid: Grid, initial_potential) -> np.ndarray | None:
     """The start :math:`v_0 = u_0 - \tfrac12|x|^2` from a given potential :math:`u_0` (checked), else ``None``."""
     if initial_potential is None:
         return None
-    u0 = np.asarray(initial_potential, dtype=float)
+    try:
+        u0 = np.asarray(initial_potential, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"initial_potential must be an array of real numbers shaped {grid.shape} "
+                         f"({type(exc).__name__}: {' '.join(str(exc).split())[:100]})") from None
     if u0.shape != grid.shape:
         raise InputError(f"initial_potential has shape {u0.shape}, expected {grid.shape} for cells "
                          f"{grid.cells}, dim={grid.dim}")
@@ -422,6 +426,10 @@ def _result(grid: Grid, method: str, opts, unit: Density, out, solver, coarse_hi
     if status is not Status.CONVERGED:
         log.warning("%s: %s", status.value, message)
     quality = _quality(st.vertices)
+    mass_error = None
+    if not diagnostics.tangled_cells and not diagnostics.outside_vertices and np.all(np.isfinite(st.vertices)):
+        # the cells tile the box: their quadrature of the unit-mean density should give its volume
+        mass_error = cell_mass_error(st.vertices, unit, float(np.prod([hi - lo for lo, hi in grid.box])))
     timings = {"controls": timer.controls, "assembly": timer.assembly, "setup": timer.setup,
                "solve": timer.solve, **timings}
     result = GridResult(
@@ -435,12 +443,19 @@ def _result(grid: Grid, method: str, opts, unit: Density, out, solver, coarse_hi
         mass_scale=unit.scale, mass_error_estimate=unit.mass().relative_error_estimate,
         timings=timings, linear_solver=solver.name, linear_iterations=solver.stats.iterations,
         peak_memory_mib=_peak_memory_mib(), estimate=estimate, continuation_steps=continuation_steps,
-        quality=quality,
+        quality=quality, cell_mass_error=mass_error,
     )
     if result.under_resolved:
-        what = (f"the estimated vertex error {estimate.error:.2g} is {estimate.error / grid.cell_size:.2g} of a cell"
-                if estimate is not None else f"no grid of about half the cells {tuple(c // 2 for c in grid.cells)} "
-                                             f"could be solved for an error estimate")
+        if mass_error is not None and abs(mass_error) > MASS_UNRESOLVED:
+            what = (f"the cells' Gauss quadrature of the density is off by {abs(mass_error):.2g} of its mass (a "
+                    f"feature narrower than the cells, between the quadrature points)")
+            if estimate is not None:
+                what += f"; the estimated vertex error, {estimate.error:.2g}, cannot see it"
+        elif estimate is not None:
+            what = f"the estimated vertex error {estimate.error:.2g} is {estimate.error / grid.cell_size:.2g} of a cell"
+        else:
+            what = (f"no grid of about half the cells {tuple(c // 2 for c in grid.cells)} could be solved for an "
+                    f"error estimate")
         warnings.warn(f"the grid does not resolve the density: {what}; use a larger n or smooth the density",
                       UnderResolvedWarning, stacklevel=stacklevel)
     if quality is not None and not diagnostics.tangled_cells:  # a tangled grid has its own status

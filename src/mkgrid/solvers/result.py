@@ -17,8 +17,12 @@ from .status import Status
 
 #: a result is under-resolved when its estimated vertex error exceeds this fraction of the cell size
 UNDER_RESOLVED = 0.25
+#: ... or when the moved cells' Gauss quadrature of the density is off by more than this fraction of its mass
+#: (:func:`mkgrid.diagnostics.cell_mass_error`: at most 4e-4 on resolved grids, 2e-2 where a peak of 3 % of the
+#: mass falls between the Gauss points)
+MASS_UNRESOLVED = 1e-2
 
-__all__ = ["IterationRecord", "GridResult", "Outcome", "UNDER_RESOLVED"]
+__all__ = ["IterationRecord", "GridResult", "Outcome", "UNDER_RESOLVED", "MASS_UNRESOLVED"]
 
 
 @dataclass
@@ -103,6 +107,8 @@ class GridResult:
     estimate: ErrorEstimate | None = None
     continuation_steps: int = 0
     quality: object = None
+    #: :func:`~mkgrid.diagnostics.cell_mass_error` of an untangled grid inside its box, else None
+    cell_mass_error: float | None = None
 
     # -- the map and meshes ---------------------------------------------------
 
@@ -178,8 +184,14 @@ class GridResult:
         """Whether the estimated vertex error exceeds :data:`UNDER_RESOLVED` times the cell size (the widest ``h``).
 
         Also true for a solved system (every axis ``>= 4`` cells) without an estimate: no grid of about half
-        the cells could be solved for it, so the density is not resolved there.
+        the cells could be solved for it, so the density is not resolved there; and where the moved cells'
+        Gauss quadrature of the density misses or adds more than :data:`MASS_UNRESOLVED` of its mass
+        (:attr:`cell_mass_error`): a feature between the quadrature points, which the grid of half the cells
+        behind the estimate does not see either (measured: a peak of 3 % of the mass, a seventh of a cell wide,
+        at 16^2: estimate 2e-5, true vertex error 0.075, more than a cell; cell mass error -2.1e-2).
         """
+        if self.cell_mass_error is not None and abs(self.cell_mass_error) > MASS_UNRESOLVED:
+            return True
         if self.estimate is None:
             return self.n >= 4 and Status(self.status) in (Status.CONVERGED, Status.TANGLED, Status.LEFT_BOX)
         return self.estimate.error > UNDER_RESOLVED * self.grid.cell_size
@@ -220,7 +232,8 @@ class GridResult:
             "peak_memory_mib": self.peak_memory_mib,
             **(self.estimate.as_dict() if self.estimate is not None else
                {"estimated_error": None, "estimate_coarse_n": None, "estimate_coarse_cells": None}),
-            "under_resolved": self.under_resolved, "continuation_steps": self.continuation_steps,
+            "under_resolved": self.under_resolved, "cell_mass_error": self.cell_mass_error,
+            "continuation_steps": self.continuation_steps,
             "quality": None if self.quality is None else self.quality.as_dict(),
             "options": {f.name: getattr(self.options, f.name) for f in fields(self.options)},
         }
