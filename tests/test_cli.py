@@ -179,6 +179,29 @@ def test_reproduce_prints_thesis_beside_ours(capsys, tmp_path):
     assert "Table 4.1" in out
 
 
+@pytest.mark.parametrize("args, message", [
+    (["--json", "{tmp}/nodir/x.json"], "--json '{tmp}/nodir/x.json': the folder '{tmp}/nodir' does not exist"),
+    (["--markdown", "{tmp}"], "--markdown '{tmp}' is a folder"),
+    (["--markdown", "{tmp}/t.txt", "--json", "{tmp}/t.txt"], "--markdown and --json name the same file"),
+])
+def test_reproduce_output_paths_are_checked_before_the_solves(capsys, tmp_path, monkeypatch, args, message):
+    import mkgrid.reproduce
+
+    def never(*a, **k):
+        raise AssertionError("solved before the paths were checked")
+
+    monkeypatch.setattr(mkgrid.reproduce, "reproduce", never)
+    code, out, err = _run(capsys, "reproduce", "--example", "1", *[a.format(tmp=tmp_path) for a in args])
+    assert code == 1 and out == "" and message.format(tmp=tmp_path) in err, err
+    assert err.startswith("mkgrid: error: ") and err.count("\n") == 1 and list(tmp_path.iterdir()) == []
+
+
+def test_mesh_cells_without_mesh_is_named(capsys, tmp_path):
+    code, out, err = _run(capsys, "solve", "--density", "1 + x", "--n", "8", "--mesh-cells", "triangle",
+                          "--out", str(tmp_path / "o"))
+    assert code == 1 and "--mesh-cells triangle applies to --mesh files" in err and not (tmp_path / "o").exists()
+
+
 def test_reproduce_bad_example(capsys):
     code, out, err = _run(capsys, "reproduce", "--example", "7")
     assert code == 1 and out == ""

@@ -184,7 +184,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--stopping", metavar="NAME", help="with --method thesis: tight (default) or thesis")
     r.add_argument("--markdown", type=Path, metavar="FILE", help="also write the Markdown table here "
                    "(and the convergence histories beside it, FILE's name + -history.png)")
-    r.add_argument("--json", type=Path, metavar="FILE", help="also write the rows as JSON here")
+    r.add_argument("--json", type=Path, metavar="FILE", help="also write the rows as JSON here (and, without "
+                   "--markdown, the convergence histories beside it, FILE's name + -history.png)")
     return p
 
 
@@ -365,6 +366,8 @@ def _solve(args) -> int:
     from . import solve
     from .distributed import check_backend
 
+    if args.mesh_cells is not None and not args.mesh:
+        raise InputError(f"--mesh-cells {args.mesh_cells} applies to --mesh files: give --mesh PATH")
     if check_backend(args.backend) == "petsc":  # a bad value: one line, exit 1
         return _solve_distributed(args)
     density, label, dim = _density_of(args)
@@ -522,6 +525,15 @@ def _reproduce(args) -> int:
     kwargs = {} if args.n_values is None else {"n_values": tuple(args.n_values)}
     if args.stopping is not None:
         kwargs["stopping"] = args.stopping
+    # the files' folders and names checked before the solves (minutes for the 3-D tables), not after
+    paths = {name: Path(p) for name, p in (("--markdown", args.markdown), ("--json", args.json)) if p is not None}
+    for name, path in paths.items():
+        if not path.parent.is_dir():
+            raise InputError(f"{name} {str(path)!r}: the folder {str(path.parent)!r} does not exist")
+        if path.is_dir():
+            raise InputError(f"{name} {str(path)!r} is a folder: give a file name")
+    if len(paths) == 2 and paths["--markdown"].resolve() == paths["--json"].resolve():
+        raise InputError(f"--markdown and --json name the same file {str(args.json)!r}: give two names")
     histories = {}
     rows = reproduce(args.example, method=args.method, histories=histories, **kwargs)
     md = to_markdown(rows)
@@ -535,9 +547,18 @@ def _reproduce(args) -> int:
             save_history_figure(args.example, histories, table.with_name(table.stem + "-history.png"),
                                 method=args.method, stopping=args.stopping)
     except OSError as e:
-        raise InputError(f"cannot write {e.filename!r}: {e.strerror or e}") from None
+        raise InputError(f"cannot write {str(_user_path(e.filename, paths))!r}: {e.strerror or e}") from None
     print(md, end="")
     return 0
+
+
+def _user_path(filename, paths: dict) -> object:
+    """The user's path behind ``filename`` where it is the temporary file of one (``.NAME.<hex>.tmp``)."""
+    name = Path(str(filename)).name
+    for path in paths.values():
+        if name.startswith("." + path.name + "."):
+            return path
+    return filename
 
 
 def _join_expression_values(argv: list[str], option_strings) -> list[str]:
