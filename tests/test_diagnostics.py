@@ -187,7 +187,8 @@ def test_a_peak_between_the_quadrature_points_is_under_resolved():
     # 3 % of the mass in a peak a seventh of a cell wide at 16^2: the grid of half the cells misses it too, so
     # the estimate is tiny; the cells' quadrature misses the peak's mass, and the result says under-resolved
     expr = "1 + 1e2*exp(-((x-0.513)**2 + (y-0.471)**2)/1e-4)"
-    with pytest.warns(mkgrid.UnderResolvedWarning, match=r"Gauss quadrature of the density is off by 0\.02"):
+    words = r"quadrature of the density is off by 0\.021 .*cannot see them"
+    with pytest.warns(mkgrid.UnderResolvedWarning, match=words):
         r = mkgrid.solve(expr, n=16)
     assert r.converged and r.estimated_error < 1e-3 * r.grid.cell_size
     assert r.cell_mass_error < -MASS_UNRESOLVED and r.under_resolved

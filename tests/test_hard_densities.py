@@ -180,6 +180,7 @@ def test_steep_exponentials_end_with_a_status_not_an_error(expr):
     assert r.status != "converged" or (r.diagnostics.tangled_cells == 0 and r.diagnostics.outside_vertices == 0)
     if not r.converged:
         assert r.exit_code == mkgrid.EXIT_CODES[mkgrid.Status(r.status)] > 0 and r.message
+        assert r.cell_mass_error is None  # an unsolved grid's quadrature would say nothing of resolution
 
 
 def test_a_density_that_is_not_positive_inside_the_box_is_still_named():

@@ -24,7 +24,7 @@ from .estimate import estimate_error
 from .newton import policy_iteration
 from .options import NewtonOptions, default_tol, make_options
 from .problem import Problem, Timer
-from .result import MASS_UNRESOLVED, GridResult
+from .result import MASS_UNRESOLVED, UNDER_RESOLVED, GridResult
 from .status import Status
 from .thesis import thesis_algorithm
 
@@ -427,8 +427,9 @@ def _result(grid: Grid, method: str, opts, unit: Density, out, solver, coarse_hi
         log.warning("%s: %s", status.value, message)
     quality = _quality(st.vertices)
     mass_error = None
-    if not diagnostics.tangled_cells and not diagnostics.outside_vertices and np.all(np.isfinite(st.vertices)):
-        # the cells tile the box: their quadrature of the unit-mean density should give its volume
+    if status is Status.CONVERGED:
+        # a solved, usable grid: its cells tile the box, so their quadrature of the unit-mean density should give
+        # its volume (an unsolved grid does not equidistribute the density: its quadrature would say nothing)
         mass_error = cell_mass_error(st.vertices, unit, float(np.prod([hi - lo for lo, hi in grid.box])))
     timings = {"controls": timer.controls, "assembly": timer.assembly, "setup": timer.setup,
                "solve": timer.solve, **timings}
@@ -446,11 +447,16 @@ def _result(grid: Grid, method: str, opts, unit: Density, out, solver, coarse_hi
         quality=quality, cell_mass_error=mass_error,
     )
     if result.under_resolved:
+        by_estimate = estimate is not None and estimate.error > UNDER_RESOLVED * grid.cell_size
         if mass_error is not None and abs(mass_error) > MASS_UNRESOLVED:
-            what = (f"the cells' Gauss quadrature of the density is off by {abs(mass_error):.2g} of its mass (a "
-                    f"feature narrower than the cells, between the quadrature points)")
-            if estimate is not None:
-                what += f"; the estimated vertex error, {estimate.error:.2g}, cannot see it"
+            what = (f"the cells' Gauss quadrature of the density is off by {abs(mass_error):.2g} of its mass (features "
+                    f"narrower than the cells)")
+            if by_estimate:
+                what += (f", and the estimated vertex error {estimate.error:.2g} is "
+                         f"{estimate.error / grid.cell_size:.2g} of a cell")
+            elif estimate is not None:
+                what += (f"; the estimated vertex error, {estimate.error:.2g}, cannot see them (the grid of half the "
+                         f"cells misses them too)")
         elif estimate is not None:
             what = f"the estimated vertex error {estimate.error:.2g} is {estimate.error / grid.cell_size:.2g} of a cell"
         else:

@@ -107,7 +107,7 @@ class GridResult:
     estimate: ErrorEstimate | None = None
     continuation_steps: int = 0
     quality: object = None
-    #: :func:`~mkgrid.diagnostics.cell_mass_error` of an untangled grid inside its box, else None
+    #: :func:`~mkgrid.diagnostics.cell_mass_error` of a converged grid, else None
     cell_mass_error: float | None = None
 
     # -- the map and meshes ---------------------------------------------------
