@@ -1,5 +1,6 @@
 """Tests of the command line, run in-process through mkgrid.cli.main."""
 
+import contextlib
 import dataclasses
 import errno
 import json
@@ -194,6 +195,20 @@ def test_reproduce_output_paths_are_checked_before_the_solves(capsys, tmp_path, 
     code, out, err = _run(capsys, "reproduce", "--example", "1", *[a.format(tmp=tmp_path) for a in args])
     assert code == 1 and out == "" and message.format(tmp=tmp_path) in err, err
     assert err.startswith("mkgrid: error: ") and err.count("\n") == 1 and list(tmp_path.iterdir()) == []
+
+
+def test_reproduce_failed_write_names_the_users_file(capsys, tmp_path, monkeypatch):
+    import mkgrid.io
+
+    @contextlib.contextmanager
+    def full(path):
+        raise OSError(28, "No space left on device")
+        yield
+
+    monkeypatch.setattr(mkgrid.io, "atomic_path", full)
+    target = tmp_path / "t.json"
+    code, out, err = _run(capsys, "reproduce", "--example", "1", "--n-values", "8", "--json", str(target))
+    assert code == 1 and err == f"mkgrid: error: cannot write --json {str(target)!r}: No space left on device\n"
 
 
 def test_mesh_cells_without_mesh_is_named(capsys, tmp_path):

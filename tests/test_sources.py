@@ -560,6 +560,7 @@ def test_solve_spans_array_samples_over_the_solve_box():
     (np.ones((5, 5, 5)), {"dim": 2}, ["3-D array of samples", "(5, 5, 5)", "dim=2", "pass dim=3"]),
     (np.ones((5, 5)), {"dim": 3}, ["2-D array of samples", "dim=3"]),
     ({"rho": 1}, {}, ["an array of samples", "a Density", "{'rho': 1}"]),
+    ([[1.0, 2.0], [3.0]], {}, ["values must be an array of real numbers"]),  # ragged lists
 ])
 def test_solve_names_a_density_of_the_wrong_kind_or_dimension(density, kw, words):
     with pytest.raises(InputError) as info:

@@ -478,10 +478,8 @@ def _move(args) -> int:
 
     density, label = _move_density(args)
     check_mesh_path(args.out, name="--out")
-    if args.report is not None and not args.report.parent.is_dir():
-        raise InputError(f"--report {str(args.report)!r}: the folder {str(args.report.parent)!r} does not exist")
-    if args.report is not None and args.report.is_dir():
-        raise InputError(f"--report {str(args.report)!r} is a folder: give the report's file name")
+    if args.report is not None:
+        _check_output_file(args.report, "--report")
     moved = move_mesh(args.mesh, density, n=args.n, box=args.box, allow_inverted=args.allow_inverted)
     _check_signals()
     g = moved.grid_result
@@ -492,12 +490,10 @@ def _move(args) -> int:
     moved.save(args.out)
     if args.report is not None:
         try:
-            _write_text(args.report, json.dumps(json_safe(moved.report()), indent=2) + "\n")
-        except BaseException as e:
+            _write_text(args.report, json.dumps(json_safe(moved.report()), indent=2) + "\n", "--report")
+        except BaseException:
             with contextlib.suppress(OSError):  # no moved mesh without its report
                 args.out.unlink(missing_ok=True)
-            if isinstance(e, OSError):
-                raise InputError(f"cannot write --report {str(args.report)!r}: {e.strerror or e}") from None
             raise
     if not args.quiet:
         b, a = moved.before, moved.after
@@ -512,11 +508,24 @@ def _move(args) -> int:
     return g.exit_code
 
 
-def _write_text(path: Path, text: str) -> None:
+def _check_output_file(path: Path, name: str) -> None:
+    """Refuse an output file ``path`` (option ``name``) whose folder is missing or that is a folder, before any
+    work."""
+    if not path.parent.is_dir():
+        raise InputError(f"{name} {str(path)!r}: the folder {str(path.parent)!r} does not exist")
+    if path.is_dir():
+        raise InputError(f"{name} {str(path)!r} is a folder: give a file name")
+
+
+def _write_text(path: Path, text: str, name: str) -> None:
+    """``text`` written whole to ``path``; a failure (a full disk) is a one-line error naming option ``name``."""
     from .io import atomic_path
 
-    with atomic_path(path) as tmp:
-        tmp.write_text(text)
+    try:
+        with atomic_path(path) as tmp:
+            tmp.write_text(text)
+    except OSError as e:
+        raise InputError(f"cannot write {name} {str(path)!r}: {e.strerror or e}") from None
 
 
 def _reproduce(args) -> int:
@@ -528,37 +537,25 @@ def _reproduce(args) -> int:
     # the files' folders and names checked before the solves (minutes for the 3-D tables), not after
     paths = {name: Path(p) for name, p in (("--markdown", args.markdown), ("--json", args.json)) if p is not None}
     for name, path in paths.items():
-        if not path.parent.is_dir():
-            raise InputError(f"{name} {str(path)!r}: the folder {str(path.parent)!r} does not exist")
-        if path.is_dir():
-            raise InputError(f"{name} {str(path)!r} is a folder: give a file name")
+        _check_output_file(path, name)
     if len(paths) == 2 and paths["--markdown"].resolve() == paths["--json"].resolve():
         raise InputError(f"--markdown and --json name the same file {str(args.json)!r}: give two names")
     histories = {}
     rows = reproduce(args.example, method=args.method, histories=histories, **kwargs)
     md = to_markdown(rows)
-    try:
-        if args.markdown is not None:
-            _write_text(args.markdown, md)
-        if args.json is not None:
-            _write_text(args.json, to_json(rows))
-        table = args.markdown if args.markdown is not None else args.json
-        if table is not None:  # the convergence histories (as Figs 4.4-4.5) beside the table
-            save_history_figure(args.example, histories, table.with_name(table.stem + "-history.png"),
-                                method=args.method, stopping=args.stopping)
-    except OSError as e:
-        raise InputError(f"cannot write {str(_user_path(e.filename, paths))!r}: {e.strerror or e}") from None
+    if args.markdown is not None:
+        _write_text(args.markdown, md, "--markdown")
+    if args.json is not None:
+        _write_text(args.json, to_json(rows), "--json")
+    table = args.markdown if args.markdown is not None else args.json
+    if table is not None:  # the convergence histories (as Figs 4.4-4.5) beside the table
+        figure = table.with_name(table.stem + "-history.png")
+        try:
+            save_history_figure(args.example, histories, figure, method=args.method, stopping=args.stopping)
+        except OSError as e:
+            raise InputError(f"cannot write {str(figure)!r}: {e.strerror or e}") from None
     print(md, end="")
     return 0
-
-
-def _user_path(filename, paths: dict) -> object:
-    """The user's path behind ``filename`` where it is the temporary file of one (``.NAME.<hex>.tmp``)."""
-    name = Path(str(filename)).name
-    for path in paths.values():
-        if name.startswith("." + path.name + "."):
-            return path
-    return filename
 
 
 def _join_expression_values(argv: list[str], option_strings) -> list[str]:

@@ -470,7 +470,7 @@ class Density:
                 # the size first: a small call, the common case, pays one comparison
                 if views and views[0].size >= _pointwise.THRESHOLD and self.thread_safe and shape is not None:
                     return self._chunked(views)
-                vals = _real(self.function(*views), self.name)
+                vals = real_values(self.function(*views), f"density {self.name!r}")
             if shape is not None and vals.shape == shape:  # the common case, without broadcasting's overhead
                 return self.scale * vals
             if shape is None:
@@ -499,7 +499,7 @@ class Density:
         function, scale = self.function, self.scale
 
         def task(start: int, stop: int) -> None:
-            vals = _real(function(*(f[start:stop] for f in flat)), self.name)
+            vals = real_values(function(*(f[start:stop] for f in flat)), f"density {self.name!r}")
             np.multiply(scale, vals, out=out[start:stop])
 
         _pointwise.map_chunks(task, out.size, workers=_pointwise.threads())
@@ -631,12 +631,12 @@ class Density:
 def as_density(density, dim: int, box=None) -> Density:
     """Turn an example number, an expression string, a callable, an array of samples or a :class:`Density` into a
     :class:`Density` on ``box`` (default: the density's own box, else the unit box)."""
-    if isinstance(density, (np.ndarray, list, tuple)):
+    ndim = sample_ndim(density)
+    if ndim is not None:
         # samples span the box they are given for: the solve's (default the unit box), as ``--box`` does on the
         # command line
         from .sources import from_array
 
-        ndim = np.ndim(density) if not isinstance(density, np.ndarray) else density.ndim
         if ndim in (2, 3) and ndim != dim:
             raise InputError(f"density is a {ndim}-D array of samples (shape {np.shape(density)}) but dim={dim}; "
                              f"pass dim={ndim} or leave dim out")
@@ -645,6 +645,17 @@ def as_density(density, dim: int, box=None) -> Density:
     if box is None:
         return out if out.box is not None else out.on_box(as_box(None, dim))
     return out.on_box(box)
+
+
+def sample_ndim(density) -> int | None:
+    """The number of axes of ``density`` given as samples (an array or nested lists), else ``None``; ``-1`` for
+    ragged lists, which :func:`~mkgrid.sources.from_array` refuses with its own message."""
+    if not isinstance(density, (np.ndarray, list, tuple)):
+        return None
+    try:
+        return int(np.ndim(density))
+    except ValueError:
+        return -1
 
 
 def _as_density(density, dim: int) -> Density:
@@ -671,13 +682,13 @@ def _as_density(density, dim: int) -> Density:
     )
 
 
-def _real(values, name: str) -> np.ndarray:
-    """A density function's values as floats; complex values are refused (NumPy would drop the imaginary part
-    with only a ComplexWarning)."""
+def real_values(values, label: str) -> np.ndarray:
+    """A user function's values as floats; complex values are refused, naming ``label`` (NumPy would drop the
+    imaginary part with only a ComplexWarning)."""
     out = np.asarray(values)
     if np.iscomplexobj(out):
-        raise InputError(f"density {name!r} returned complex values (dtype {out.dtype}); a density is real: pass "
-                         f"its real part or modulus")
+        raise InputError(f"{label} returned complex values (dtype {out.dtype}); it must be real: pass its real part "
+                         f"or modulus")
     return np.asarray(out, dtype=float)
 
 

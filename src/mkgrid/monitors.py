@@ -40,7 +40,7 @@ import numbers
 
 import numpy as np
 
-from .density import Density
+from .density import Density, real_values
 from .errors import InputError
 from .grid import as_box
 from .sources import (
@@ -127,11 +127,8 @@ def _formula_samples(fn, label: str, box, shape) -> np.ndarray:
         views.append(c)
     try:
         with np.errstate(all="ignore"):
-            values = np.asarray(fn(*views))
-        if np.iscomplexobj(values):
-            raise InputError(f"f {label!r} returned complex values (dtype {values.dtype}); a monitor needs a real "
-                             f"f: pass its real part, modulus or phase")
-        values = np.broadcast_to(np.asarray(values, dtype=float), coords[0].shape).astype(float)
+            values = real_values(fn(*views), f"f {label!r}")
+        values = np.broadcast_to(values, coords[0].shape).astype(float)
     except InputError:
         raise
     except Exception as exc:  # a user's callable: its failure is bad input, in one line

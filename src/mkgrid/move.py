@@ -166,7 +166,7 @@ def move_mesh(mesh, density_or_result, *, n=None, box=None, allow_inverted: bool
         mesh = read_mesh(mesh)
     d = _dimension(mesh)
     P = np.asarray(mesh.points, dtype=float)
-    if P.ndim != 2 or P.shape[0] == 0:
+    if P.size == 0:
         raise InputError(f"mesh has no points (points shaped {P.shape}): nothing to move")
     if P.ndim != 2 or P.shape[1] < d or not np.all(np.isfinite(P)):
         raise InputError(f"mesh points must be finite and shaped (M, {d}) or (M, 3), got shape {P.shape}")

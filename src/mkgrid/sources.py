@@ -479,8 +479,9 @@ def _check_smooth_width(sigma: tuple[float, ...], shape, name: str = "smooth") -
 def _check_range(arr: np.ndarray, name: str = "values") -> None:
     """Refuse positive samples whose magnitude or contrast the solve cannot represent (:data:`MAX_MAGNITUDE`,
     :data:`MAX_CONTRAST`), naming the extreme samples."""
-    top, low = float(arr.max()), float(arr.min())
-    where_top, where_low = _index(np.argmax(arr), arr.shape), _index(np.argmin(arr), arr.shape)
+    i_top, i_low = int(np.argmax(arr)), int(np.argmin(arr))
+    top, low = float(arr.flat[i_top]), float(arr.flat[i_low])
+    where_top, where_low = _index(i_top, arr.shape), _index(i_low, arr.shape)
     if top > MAX_MAGNITUDE or low < 1.0 / MAX_MAGNITUDE:
         raise InputError(f"{name} range over [{low:.3g}, {top:.3g}] (least at index {where_low}, largest at "
                          f"{where_top}); magnitudes outside [{1 / MAX_MAGNITUDE:.0e}, {MAX_MAGNITUDE:.0e}] are not "

@@ -13,7 +13,7 @@ from dataclasses import replace
 import numpy as np
 
 from .._optional import available
-from ..density import Density, as_density
+from ..density import Density, as_density, sample_ndim
 from ..diagnostics import cell_mass_error, diagnose
 from ..errors import InputError, UnderResolvedWarning
 from ..grid import Grid, refine_cubic
@@ -213,14 +213,8 @@ def _dimension(density, n, box) -> int:
         return example(int(density)).dim
     if isinstance(density, Density):
         return density.dim
-    if isinstance(density, (np.ndarray, list, tuple)):
-        try:
-            ndim = np.ndim(density)
-        except ValueError:  # a ragged list: from_array names the problem
-            ndim = 2
-        if ndim in (2, 3):
-            return ndim
-    return 2
+    ndim = sample_ndim(density)
+    return ndim if ndim in (2, 3) else 2
 
 
 def solve(density=1, *, n=80, dim: int | None = None, box=None, method: str = "newton",
@@ -430,7 +424,7 @@ def _result(grid: Grid, method: str, opts, unit: Density, out, solver, coarse_hi
     if status is Status.CONVERGED:
         # a solved, usable grid: its cells tile the box, so their quadrature of the unit-mean density should give
         # its volume (an unsolved grid does not equidistribute the density: its quadrature would say nothing)
-        mass_error = cell_mass_error(st.vertices, unit, float(np.prod([hi - lo for lo, hi in grid.box])))
+        mass_error = cell_mass_error(st.vertices, unit, grid.volume)
     timings = {"controls": timer.controls, "assembly": timer.assembly, "setup": timer.setup,
                "solve": timer.solve, **timings}
     result = GridResult(
