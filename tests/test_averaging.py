@@ -138,8 +138,7 @@ def test_newton_matrix_columns_are_the_derivative_at_screened_vertices(case):
     The residual depends on the central Hessian through the density's mean, so the correction enters the exact
     derivative on the central second differences (the mean of the two cross stencils), not on the stencils the
     controls select: with the latter the columns were 2-10 % off here.  Central differences of the residual are
-    the reference; rows on a face (where the blend's delta0 depends on the neighbour's density, not linearised)
-    or at a kink of the control choice (``constrained``) are left out.
+    the reference; rows at a kink of the control choice (``constrained``) are left out.
     """
     import mkgrid
 
@@ -154,9 +153,7 @@ def test_newton_matrix_columns_are_the_derivative_at_screened_vertices(case):
     K = prob.newton_matrix(st).copy()
     rows, C = prob._linearisation(st)[1]
     off = np.abs(C[:, np.triu_indices(g.dim, 1)[0], np.triu_indices(g.dim, 1)[1]]).max(axis=-1)
-    interior = np.all([(i > 0) & (i < n) for i, n in zip(np.unravel_index(np.arange(g.size), g.shape), g.cells)],
-                      axis=0)
-    excluded = (~interior | st.field.constrained.reshape(-1)).reshape(g.shape)
+    excluded = st.field.constrained
     # a column reaches the rows of its 3^d neighbourhood: only those clear of excluded rows are checked
     near = np.pad(excluded, 1)
     for k in range(g.dim):
@@ -172,6 +169,35 @@ def test_newton_matrix_columns_are_the_derivative_at_screened_vertices(case):
         fd = ((prob.evaluate(v + eps * dv).value - prob.evaluate(v - eps * dv).value) / (2 * eps)).reshape(-1)
         Kd = K @ dv.reshape(-1)
         assert np.abs(Kd - fd).max() < 1e-5 * np.abs(fd).max(), j
+
+
+@pytest.mark.parametrize("case", ["example-3", "ramp-3d"])
+def test_newton_matrix_is_the_derivative_on_the_faces(case):
+    """On a face where the density changes steeply the blend's delta0 falls with the steepness; the residual's
+    dependence through it is in the Newton matrix.  Central differences of the residual along smooth directions,
+    face rows included (before 2026-12-14 the steepness was read from the inner neighbour's moved vertex, outside
+    the stencil: these errors were 3e-2 and Example 3 at 32^2 converged linearly, rate 0.06)."""
+    import mkgrid
+
+    if case == "example-3":
+        r = mkgrid.solve(3, n=32)
+    else:
+        r = mkgrid.solve("1 + 8*x + 2*y*z", n=8, dim=3)
+    g = r.grid
+    prob = Problem(g, r.density, average=True)
+    v = r.potential - 0.5 * np.sum(g.points**2, axis=-1)
+    st = prob.evaluate(v)
+    assert st.dual.delta0.min() < 0.9 * prob.averager.delta0  # a steep face: its delta0 is in use
+    K = prob.newton_matrix(st).copy()
+    x = g.points
+    eps = 1e-5
+    for w in (np.sin(3 * x[..., 0]) * np.cos(2 * x[..., 1]), np.cos(np.pi * x[..., 0]) + x[..., 1] ** 3):
+        w = 1e-3 * w
+        fd = (prob.evaluate(v + eps * w).value - prob.evaluate(v - eps * w).value) / (2 * eps)
+        Kd = (K @ w.reshape(-1)).reshape(g.shape)
+        faces = ~np.all([(i > 0) & (i < n) for i, n in zip(np.indices(g.shape), g.cells)], axis=0)
+        assert np.abs(Kd - fd)[faces].max() < 1e-4 * np.abs(fd).max()
+        assert np.linalg.norm(Kd - fd) < 1e-4 * np.linalg.norm(fd)
 
 
 def _unbatched_mean(avg, vertices, HS, screened):
@@ -251,18 +277,14 @@ def test_batched_density_evaluation_equals_the_unbatched(dim):
     counting.calls = 0
     grad, dH = avg.derivatives(V, out)
     assert counting.calls == 1
-    delta = 1.0 - out.centre / out.mean
-    from mkgrid.averaging import _limiter
-
-    g_of, dg = _limiter(delta, out.delta0)
-    a_c, a_m = 1.0 - dg, g_of + dg * out.centre / out.mean
+    a_c, W = out.weights
     ref = extended_gradient(dens, V, g.spacing * GRADIENT_STEP).reshape(-1, dim)
     ref[out.screened] *= a_c[:, None]
-    use = np.abs(a_m) > 1e-4
+    use = np.max(np.abs(W), axis=0) * 2**dim > 1e-4
     assert use.any()
     gauss = out.points[:, use]
-    per_point = [extended_gradient(dens, gauss[q], g.spacing * GRADIENT_STEP) for q in range(gauss.shape[0])]
-    g_mean = sum(per_point[1:], per_point[0])
-    ref[out.screened[use]] += a_m[use, None] * g_mean / 2**dim
+    per_point = [W[q, use, None] * extended_gradient(dens, gauss[q], g.spacing * GRADIENT_STEP)
+                 for q in range(gauss.shape[0])]
+    ref[out.screened[use]] += sum(per_point[1:], per_point[0])
     assert np.max(np.abs(grad.reshape(-1, dim) - ref)) <= 1e-12 * np.max(np.abs(ref))
     assert np.abs(dH[use]).max() > 0 and np.all(dH[~use] == 0)

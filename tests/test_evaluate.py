@@ -207,18 +207,55 @@ def test_blend_and_drift_equal_the_numpy_averaging(cells, box):
     ref.averager.compiled = False
     v = _potential(g, 6)
     a, b = fast.evaluate(v), ref.evaluate(v)
-    assert a.dual.weights is not None and b.dual.weights is None
     assert 0 < a.dual.screened.size < g.size and a.dual.averaged > 0
     assert np.array_equal(a.dual.screened, b.dual.screened)
     assert a.dual.averaged == b.dual.averaged
     for name in ("centre", "mean", "hessians", "points"):
         assert np.array_equal(getattr(a.dual, name), getattr(b.dual, name)), name
     assert np.max(np.abs(a.dual.value - b.dual.value)) <= 1e-14 * np.max(b.dual.value)
-    # the same state into both linearisations: the compiled drift against derivatives + the NumPy weights
+    # the blend's delta0 (steep faces: below the interior's) and weights, each computed by its own code
+    assert np.max(np.abs(a.dual.delta0 - b.dual.delta0)) <= 1e-14
+    assert a.dual.delta0.min() < 0.9 * fast.averager.delta0
+    for x, y in zip(a.dual.weights, b.dual.weights):
+        assert x.shape == y.shape and np.max(np.abs(x - y)) <= 1e-12 * np.max(np.abs(y))
+    # the same state into both linearisations: the compiled drift against the NumPy derivatives
     beta, (rows, C) = fast._linearisation(a)
-    ref_beta, (ref_rows, ref_C) = ref._linearisation(
-        type(a)(a.v, a.vertices, a.field, a.rho, type(a.dual)(**{**a.dual.__dict__, "weights": None})))
+    ref_beta, (ref_rows, ref_C) = ref._linearisation(a)
     assert np.array_equal(rows, ref_rows)
     assert np.max(np.abs(beta - ref_beta)) <= 1e-13 * np.max(np.abs(ref_beta))
     assert np.max(np.abs(C - ref_C)) <= 1e-13 * max(np.max(np.abs(ref_C)), 1e-300)
     assert np.abs(ref_C).max() > 0
+
+
+def test_blend_of_values_that_underflow_or_vanish_gives_zero_not_an_exception():
+    """A point value of 1e-170 (its square underflows), a subnormal one, and a Gauss mean of 0 (a diverging
+    iterate's points): no warning or ZeroDivisionError, compiled and with NumPy alike; the first two blend as any
+    other, the zero mean gives rho = 0 with zero weights, and Problem.evaluate then decides whose fault it is
+    (tests/test_hard_densities.py)."""
+    import warnings
+
+    from mkgrid import _evaluate
+
+    g = Grid(4, 2)
+    avg = DualCellAverage(g, Density(lambda x, y: 1 + x, 2))
+    rho = np.ones(g.shape)
+    rows = np.array([0, 1, 2, 12])  # corner, face, face, interior
+    rho.reshape(-1)[rows] = [1e-170, 5e-320, 1.0, 1.0]
+    values = np.ones((4, rows.size))
+    values[:, 0] = [1e-170, 2e-170, 1e-170, 2e-170]  # a steep corner of tiny values
+    values[:, 2] = 0.0  # a mean of 0
+    values[:, 3] = [0.9, 1.1, 0.95, 1.2]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        a_rho, b_rho = rho.copy(), rho.copy()
+        a = _evaluate.blend(a_rho, rows, values, 0.3, 0.05, FACE_STEEPNESS)
+        b = avg._blend_numpy(b_rho, rows, values)
+    assert np.all(np.isfinite(a_rho)) and np.array_equal(a_rho == 0, b_rho == 0)
+    assert list(np.flatnonzero(a_rho.reshape(-1) == 0)) == [2]  # the zero mean
+    assert 1e-170 < a_rho.reshape(-1)[0] < 2e-170  # the tiny steep corner: between its point value and its mean
+    assert 0.9 < a_rho.reshape(-1)[1] < 1.0  # a subnormal point value beside a mean of 1: the mean takes over
+    assert a[3][0] < 0.3  # the tiny corner still reads as steep: relative, not absolute
+    for x, y in zip(a[4], b[4]):
+        assert np.all(np.isfinite(x)) and np.allclose(x, y, rtol=1e-12, atol=0)
+        assert np.all(x[..., 2] == 0)
+    assert np.allclose(a_rho, b_rho, rtol=1e-13, atol=0)

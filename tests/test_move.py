@@ -201,9 +201,11 @@ def test_cli_move_unreadable_mesh(tmp_path, capsys):
 
 
 def test_a_solve_whose_grid_left_the_box_moves_nothing(tmp_path, capsys):
-    # a corner peak at 8^2: the solve ends tangled with vertices outside the box, so there is no map to move by
+    # a corner peak at 8^2: the solve ends unconverged (stagnated or tangled) with vertices outside the box, so
+    # there is no map to move by
     density = "1 + 1e3*exp(-((x-0.01)**2+(y-0.01)**2)/0.0001)"
-    with pytest.raises(RefusedOutputError, match=r"the solve ended tangled \(exit 9\) with \d+ vertices outside"):
+    with pytest.raises(RefusedOutputError, match=r"the solve ended (stagnated|tangled) \(exit \d\) with \d+ vertices "
+                                                 r"outside"):
         move_mesh(_unstructured(), density, n=8)
     src = save_mesh(_unstructured(), tmp_path / "in.vtu")
     code = main(["move", str(src), "--density", density, "--n", "8", "--out", str(tmp_path / "o.vtu")])

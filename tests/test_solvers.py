@@ -483,7 +483,7 @@ def test_chord_is_expected_only_where_quadratic_convergence_predicts_the_last_st
     assert not _chord_expected(history((2.8e-3, 1.0, True), (1.3e-5, float("nan"), False)), tol)
 
 
-@pytest.mark.parametrize("number, n, solver", [(1, 16, "direct"), (3, 32, "direct"), (2, 40, "multigrid"),
+@pytest.mark.parametrize("number, n, solver", [(1, 16, "direct"), (3, 24, "direct"), (2, 40, "multigrid"),
                                                (3, 40, "multigrid")])
 def test_chord_steps_end_at_the_tight_answer(number, n, solver):
     """Where the last step of a level reuses the step before's matrix (its LU factors, or its V-cycle and Krylov

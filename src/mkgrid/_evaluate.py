@@ -476,8 +476,12 @@ def inside(points: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> bool:
 
 
 @njit(**_JIT)
-def _blend(rho, screened, delta0, values, centre, mean, a_c, a_m):
+def _blend(rho, screened, values, shape, delta0_in, delta0_face, steepness2, centre, mean, delta0, a_c, W):
     q = values.shape[0]
+    d = shape.size
+    half = q // 2
+    spread = delta0_in - delta0_face
+    idx = np.empty(d, dtype=np.int64)
     averaged = 0
     for r in range(screened.size):
         s = values[0, r]
@@ -485,38 +489,79 @@ def _blend(rho, screened, delta0, values, centre, mean, a_c, a_m):
             s = s + values[j, r]
         mu = s / q
         c = rho[screened[r]]
+        if not (c > 0.0 and mu > 0.0 and mu < np.inf):
+            # a point value or a mean that is not positive (a density of 1e-300 whose values underflow, a diverging
+            # iterate's Gauss points): rho 0, which Problem.evaluate reports (and whose fault it decides)
+            rho[screened[r]] = 0.0
+            centre[r], mean[r], delta0[r], a_c[r] = c, mu, delta0_in, 0.0
+            for j in range(q):
+                W[j, r] = 0.0
+            continue
+        # the face steepness from the vertex's own Gauss values (averaging.DualCellAverage._face_steepness)
+        _unravel(shape, screened[r], idx)
+        steep = 0.0
+        best = -1
+        best_D = 0.0
+        for k in range(d):
+            if idx[k] != 0 and idx[k] != shape[k] - 1:
+                continue
+            D = 0.0
+            for j in range(q):
+                if (j >> (d - 1 - k)) & 1:
+                    D = D + values[j, r]
+                else:
+                    D = D - values[j, r]
+            D = D / half / c  # relative to the point value first: c * c underflows for a density of 1e-170
+            t = 0.75 * D * D
+            if t > steep:
+                steep, best, best_D = t, k, D
+        e = delta0_in - spread * steep / (steep + steepness2)
         delta = 1.0 - c / mu
-        # the limiter g = delta^5 / (delta^4 + delta0^4) and its derivative
+        # the limiter g = delta^5 / (delta^4 + delta0^4), its derivatives in delta and delta0
         d4 = delta**4.0
-        e4 = delta0[r] ** 4.0
+        e4 = e**4.0
         den = d4 + e4
         g = delta * d4 / den
         dg = d4 * (d4 + 5 * e4) / (den * den)
+        E = mu * (-4.0 * e**3.0 * delta * d4 / (den * den)) * (-spread * steepness2 /
+                                                               ((steep + steepness2) * (steep + steepness2)))
         rho[screened[r]] = c + g * mu
         centre[r] = c
         mean[r] = mu
-        a_c[r] = 1.0 - dg
-        a_m[r] = g + dg * c / mu
-        if abs(delta) > delta0[r]:
+        delta0[r] = e
+        a_c[r] = 1.0 - dg - E * 2.0 * steep / c
+        w = (g + dg * c / mu) / q
+        dsteep = 1.5 * best_D / c / half
+        for j in range(q):
+            W[j, r] = w
+            if best >= 0:
+                W[j, r] = w + E * (dsteep if (j >> (d - 1 - best)) & 1 else -dsteep)
+        if abs(delta) > e:
             averaged += 1
     return averaged
 
 
-def blend(rho: np.ndarray, screened: np.ndarray, delta0: np.ndarray, values: np.ndarray):
+def blend(rho: np.ndarray, screened: np.ndarray, values: np.ndarray, delta0: float, face_delta0: float,
+          steepness: float):
     """The blend of :class:`mkgrid.averaging.DualCellAverage` at the screened vertices, in place in ``rho``
-    (C-contiguous): the Gauss mean of ``values`` (``(2**d, m)``, the density at the Gauss points), the point
-    value, the limiter, and the weights ``1 - g'`` and ``g + g' rho'/mean`` of the derivatives.
+    (C-contiguous, shaped as the grid): the Gauss mean of ``values`` (``(2**d, m)``, the density at the Gauss
+    points), the point value, on a face the steepness from the Gauss values and its ``delta0``, the limiter, and the
+    weights ``(a_c, W)`` of the derivatives.
 
-    Returns ``averaged, centre, mean, (a_c, a_m)``, by the operations of the NumPy reference.
+    Returns ``averaged, centre, mean, delta0, (a_c, W)``, by the operations of the NumPy reference
+    (:meth:`mkgrid.averaging.DualCellAverage._blend_numpy`).
     """
     m = screened.size
-    centre, mean, a_c, a_m = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
-    averaged = _blend(rho.reshape(-1), screened, delta0, np.ascontiguousarray(values), centre, mean, a_c, a_m)
-    return int(averaged), centre, mean, (a_c, a_m)
+    values = np.ascontiguousarray(values)
+    centre, mean, d0, a_c, W = np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(values.shape)
+    shape = np.array(rho.shape, dtype=np.int64)
+    averaged = _blend(rho.reshape(-1), screened, values, shape, float(delta0), float(face_delta0),
+                      float(steepness**2), centre, mean, d0, a_c, W)
+    return int(averaged), centre, mean, d0, (a_c, W)
 
 
 @njit(**_JIT)
-def _drift(grad, weight, screened, a_c, a_m, use, table, shape, h, normal, beta, C):
+def _drift(grad, weight, screened, a_c, W, use, table, shape, h, normal, beta, C):
     n, d = weight.shape[0], grad.shape[1]
     q = 2**d
     mu = use.size
@@ -533,17 +578,16 @@ def _drift(grad, weight, screened, a_c, a_m, use, table, shape, h, normal, beta,
         r = use[u]
         i = screened[r]
         _unravel(shape, i, idx)
-        dH[:, :] = 0.0
         for k in range(d):
-            g_mean = grad[n + u, k]
+            g_sum = grad[n + u, k] * W[0, r]
             for j in range(1, q):
-                g_mean = g_mean + grad[n + j * mu + u, k]
-            beta[i, k] = beta[i, k] + a_m[r] * g_mean / q
+                g_sum = g_sum + grad[n + j * mu + u, k] * W[j, r]
+            beta[i, k] = beta[i, k] + g_sum
             for l in range(d):
-                s = grad[n + u, k] * (h[l] * table[l, idx[l], 0])
+                s = grad[n + u, k] * W[0, r] * (h[l] * table[l, idx[l], 0])
                 for j in range(1, q):
-                    s = s + grad[n + j * mu + u, k] * (h[l] * table[l, idx[l], (j >> (d - 1 - l)) & 1])
-                dH[k, l] = a_m[r] * s / q
+                    s = s + grad[n + j * mu + u, k] * W[j, r] * (h[l] * table[l, idx[l], (j >> (d - 1 - l)) & 1])
+                dH[k, l] = s
         w = weight[i] * 0.5
         for k in range(d):
             for l in range(d):
@@ -561,7 +605,7 @@ def drift(grad: np.ndarray, weight: np.ndarray, screened: np.ndarray, weights, u
     :math:`C` at the screened vertices (``(m, d, d)``), by the operations of the NumPy reference.
 
     ``grad`` holds :math:`\nabla\rho'` at the ``n`` vertices and then at the Gauss points of the screened rows
-    ``use`` (``(2**d, len(use))``, Gauss point major); ``weights`` are ``(a_c, a_m)`` of :func:`blend`,
+    ``use`` (``(2**d, len(use))``, Gauss point major); ``weights`` are ``(a_c, W)`` of :func:`blend`,
     ``weight`` :math:`s/(d\bar\rho)` per vertex (shaped as the grid), ``normal`` the per-axis face flags of the
     vertices, ``table`` the per-axis nodes of :func:`gauss_points`.
     """
@@ -570,9 +614,10 @@ def drift(grad: np.ndarray, weight: np.ndarray, screened: np.ndarray, weights, u
     d = grad.shape[-1]
     beta = np.empty((n, d))
     C = np.zeros((screened.size, d, d))
-    a_c, a_m = weights
-    _drift(np.ascontiguousarray(grad), np.ascontiguousarray(weight.reshape(-1)), screened, a_c, a_m,
-           np.ascontiguousarray(use, dtype=np.int64), table, shape, np.asarray(h, dtype=float), normal, beta, C)
+    a_c, W = weights
+    _drift(np.ascontiguousarray(grad), np.ascontiguousarray(weight.reshape(-1)), screened, a_c,
+           np.ascontiguousarray(W), np.ascontiguousarray(use, dtype=np.int64), table, shape,
+           np.asarray(h, dtype=float), normal, beta, C)
     return beta, C
 
 
@@ -700,7 +745,7 @@ def warm_up() -> None:
         monotone_rows(A, np.arange(2), A[:2], np.ones((d, d)), True)
         inside(np.zeros((2, d)), np.zeros(d), np.ones(d))
         rows = np.arange(2)
-        averaged, centre, mean, weights = blend(np.ones(v.shape), rows, np.full(2, 0.3), np.ones((2**d, 2)))
+        averaged, centre, mean, delta0, weights = blend(np.ones(v.shape), rows, np.ones((2**d, 2)), 0.3, 0.05, 0.05)
         frozen = np.full(d, 0.5)
         frozen.flags.writeable = False  # Grid.spacing is read-only: numba compiles that variant apart
         for h in (np.full(d, 0.5), frozen):

@@ -39,7 +39,12 @@ Derivatives for the Newton step
 With :math:`q = x' + h\bar H\xi`,
 :math:`\partial\bar\rho/\partial x' = \overline{\nabla\rho'}` and
 :math:`\partial\bar\rho/\partial \bar H_{kl} = h_l\,\overline{\partial_k\rho'\,\xi_l}`
-(bars: the same Gauss means).  Gradients of ρ′ are central differences of the
+(bars: the same Gauss means).  On a face, :math:`\delta_0` falls with the
+steepness of the density across the half cell, read from the vertex's own Gauss
+values (:meth:`DualCellAverage._face_steepness`), so that the derivative through
+:math:`\delta_0` stays within the stencil and is included: per Gauss point a
+weight :math:`W_q` on :math:`\nabla\rho'(q)` (:meth:`DualCellAverage._blend_numpy`).
+Gradients of ρ′ are central differences of the
 reflected density with a quarter-cell step (a density's own ``gradient`` method
 is used where it has one).
 
@@ -220,6 +225,12 @@ def _offsets(H: np.ndarray, xi: np.ndarray, h) -> np.ndarray:
     return out
 
 
+def _used(W: np.ndarray) -> np.ndarray:
+    """The screened rows whose Gauss points' weights ``W`` (``(2**d, m)``) reach 1e-4 over the :math:`2^d` points
+    (their gradients are evaluated): below, their share of the derivative is dropped."""
+    return np.flatnonzero(np.max(np.abs(W), axis=0) * W.shape[0] > 1e-4)
+
+
 def _gauss_sum(values: np.ndarray):
     """The sum over the Gauss points (the first axis), in their order."""
     out = values[0]
@@ -276,7 +287,8 @@ class DualCellDensity:
     hessians: np.ndarray
     #: the Gauss points of the screened vertices, ``(2**d, len(screened), d)`` (reused by the derivatives)
     points: np.ndarray | None = None
-    #: the weights ``(1 - g', g + g' rho'/mean)`` of the derivatives at the screened vertices, where computed
+    #: the weights ``(a_c, W)`` of the derivatives at the screened vertices: that of the point value, and per Gauss
+    #: point ``(2**d, len(screened))`` (:meth:`DualCellAverage._blend_numpy`)
     weights: tuple | None = None
     #: whether the moved vertices and the Gauss points all lie in the density's box, where known (then the
     #: linearisation evaluates the gradient there without a box test of its own); False where not known
@@ -397,11 +409,13 @@ class DualCellAverage:
         # the box test once: its answer also spares the linearisation's (DualCellDensity.inside)
         inside = _all_inside(vertices, *self._bounds)
         rho = extended_density(self.density, vertices, self._bounds, inside=inside)
-        screened, delta0 = self._screened(rho)
+        # the screening's delta0 (from the inner neighbour's point value on a face) only decides where the mean is
+        # computed; the blend's own is the vertex's (_face_steepness)
+        screened, _ = self._screened(rho)
         empty = np.zeros(0)
         if screened.size == 0:
             return DualCellDensity(rho, 0, screened, empty, empty, empty, np.zeros((0, d, d)), np.zeros((2**d, 0, d)),
-                                   (empty, empty) if self.compiled else None, inside)
+                                   (empty, np.zeros((2**d, 0))), inside)
         gauss_inside = None  # unknown: tested with the evaluation
         if isinstance(H, tuple) and self.compiled:
             # the Gauss points' box test in the kernel that writes them
@@ -417,25 +431,78 @@ class DualCellAverage:
         # every Gauss point of every screened vertex in one call of the density
         values = extended_density(self.density, points, self._bounds, inside=gauss_inside)
         if self.compiled:
-            averaged, centre, mean, weights = _evaluate.blend(rho, screened, delta0, values)
+            averaged, centre, mean, delta0, weights = _evaluate.blend(
+                rho, screened, values, self.delta0, self.face_delta0, FACE_STEEPNESS)
             return DualCellDensity(rho, averaged, screened, delta0, centre, mean, HS, points, weights,
                                    inside and bool(gauss_inside))
+        averaged, centre, mean, delta0, weights = self._blend_numpy(rho, screened, values)
+        return DualCellDensity(rho, averaged, screened, delta0, centre, mean, HS, points, weights)
+
+    def _face_steepness(self, screened: np.ndarray, centre: np.ndarray, values: np.ndarray):
+        r"""The face steepness :math:`s = (N/\rho'(x'_i))^2` of the screened vertices from their own Gauss values
+        ``values`` (``(2**d, m)``), and its derivative with respect to them (``(2**d, m)``); zero off the faces.
+
+        :math:`N = \tfrac{\sqrt3}{2}|D_k|`, :math:`D_k` the mean of the Gauss values on the inner side of the half
+        cell across face axis :math:`k` minus the mean on the face side (the largest over the vertex's face axes):
+        for a density linear along the normal, a quarter of its change over the moved cell, as the screening's
+        estimate from the inner neighbour's point value.  Why from the vertex's own Gauss points: the residual
+        then depends on the potential only through :math:`x'_i` and :math:`\bar H_i`, whose derivatives the
+        Newton matrix holds; through the neighbour's moved vertex it reached the potential two vertices in along
+        the normal, outside the stencil, and Newton converged linearly (Example 3 at 32^2: rate 0.06, 5 fine
+        steps instead of 3).
+        """
+        d = self.grid.dim
+        idx = np.unravel_index(screened, self.grid.shape)
+        sign = 2.0 * np.array(list(product(range(2), repeat=d)), dtype=float) - 1.0  # (2**d, d): +1 on bit 1
+        steep = np.zeros(screened.size)
+        dsteep = np.zeros(values.shape)
+        for k in range(d):
+            face = (idx[k] == 0) | (idx[k] == self.grid.cells[k])
+            D = (sign[:, k] @ values) / 2 ** (d - 1) / centre  # relative first: centre**2 may underflow
+            s = 0.75 * D * D
+            better = face & (s > steep)
+            steep[better] = s[better]
+            dsteep[:, better] = sign[:, k, None] * (1.5 * D / centre / 2 ** (d - 1))[better]
+        return steep, dsteep
+
+    def _blend_numpy(self, rho: np.ndarray, screened: np.ndarray, values: np.ndarray):
+        r"""The blend at the screened vertices, in place in ``rho``, with NumPy: the reference of the compiled
+        :func:`mkgrid._evaluate.blend`.  Returns ``averaged, centre, mean, delta0, (a_c, W)``: the derivative of
+        :math:`\rho_i` is ``a_c`` times that of the point value plus ``W[q]`` times that of Gauss value ``q``."""
+        d = self.grid.dim
         mean = _gauss_sum(values) / 2**d
         centre = rho.reshape(-1)[screened]
-        delta = 1.0 - centre / mean
-        rho.reshape(-1)[screened] = centre + _limiter(delta, delta0)[0] * mean
-        return DualCellDensity(rho, int(np.sum(np.abs(delta) > delta0)), screened, delta0, centre, mean, HS,
-                               points)
+        # a point value or a mean that is not positive (values that underflow, a diverging iterate's Gauss points):
+        # rho 0 there, which Problem.evaluate reports (and whose fault it decides), as the compiled blend
+        bad = ~((centre > 0) & (mean > 0) & (mean < np.inf))
+        c, m, v = (np.where(bad, 1.0, centre), np.where(bad, 1.0, mean), np.where(bad, 1.0, values)) if bad.any() \
+            else (centre, mean, values)
+        steep, dsteep = self._face_steepness(screened, c, v)
+        s2 = FACE_STEEPNESS**2
+        spread = self.delta0 - self.face_delta0
+        delta0 = self.delta0 - spread * steep / (steep + s2)
+        delta = 1.0 - c / m
+        g, dg = _limiter(delta, delta0)
+        d4, e4 = delta**4, delta0**4
+        den = d4 + e4
+        # dg/d delta0 times d delta0 / d steepness, times the mean: the face's steepness term
+        E = m * (-4.0 * delta0**3 * delta * d4 / (den * den)) * (-spread * s2 / ((steep + s2) * (steep + s2)))
+        value = c + g * m
+        a_c = 1.0 - dg - E * 2.0 * steep / c
+        W = (g + dg * c / m) / 2**d + E * dsteep
+        value[bad], a_c[bad], W[:, bad] = 0.0, 0.0, 0.0
+        rho.reshape(-1)[screened] = value
+        averaged = int(np.sum(~bad & (np.abs(delta) > delta0)))
+        return averaged, centre, mean, delta0, (a_c, W)
 
     def drift(self, vertices: np.ndarray, dual: DualCellDensity, weight: np.ndarray, normal: np.ndarray):
         r"""The Newton linearisation in one compiled pass (:func:`mkgrid._evaluate.drift`, the arithmetic of
         :meth:`derivatives` and :meth:`mkgrid.solvers.problem.Problem._linearisation`): the drift
         :math:`-w\,\partial\rho_i/\partial x'_i` (zero along the normal on the faces, ``normal`` the per-axis face
         flags of the vertices, ``(n, d)``) and :math:`w\,\mathrm{sym}(\partial\rho_i/\partial\bar H)` at the
-        screened vertices, for the weight ``w`` per vertex.  Needs the ``weights`` of a compiled evaluation."""
+        screened vertices, for the weight ``w`` per vertex."""
         h, d = self.grid.spacing, self.grid.dim
-        a_c, a_m = dual.weights
-        use = np.flatnonzero(np.abs(a_m) > 1e-4)
+        use = _used(dual.weights[1])
         points = vertices.reshape(-1, d)
         if use.size:
             points = np.concatenate([points, dual.points[:, use].reshape(-1, d)])
@@ -444,43 +511,37 @@ class DualCellAverage:
 
     def derivatives(self, vertices: np.ndarray, dual: DualCellDensity) -> tuple[np.ndarray, np.ndarray]:
         r""":math:`\partial\rho_i/\partial x'_i` (shape ``grid.shape + (d,)``) and
-        :math:`\partial\rho_i/\partial\bar H` (not symmetrised) of ``dual``.
+        :math:`\partial\rho_i/\partial\bar H` (not symmetrised) of ``dual``, with NumPy: the reference of
+        :meth:`drift`.
 
         The second is zero but at the screened vertices and returned for those
         only, shaped ``(len(dual.screened), d, d)`` in their order.
 
-        :math:`\partial\rho_i = (1 - g')\,\partial\rho' + (g + g'\rho'/\bar\rho)\,\partial\bar\rho`;
-        the mean's own derivatives (2d evaluations per Gauss point) only where
-        its weight exceeds 1e-4.
+        :math:`\partial\rho_i = a_c\,\partial\rho'(x'_i) + \sum_q W_q\,\partial\rho'(q)` with the weights
+        ``(a_c, W)`` of the blend (:meth:`_blend_numpy`: the limiter's through the mean, and on a face its
+        steepness's through :math:`\delta_0`); the Gauss points' derivatives (2d evaluations each) only where a
+        weight exceeds 1e-4 over the :math:`2^d` points.
         """
         grid, h, d = self.grid, self.grid.spacing, self.grid.dim
         dH = np.zeros((dual.screened.size, d, d))
         if dual.screened.size == 0:
             return extended_gradient(self.density, vertices, h * GRADIENT_STEP, self._bounds), dH
-        delta = 1.0 - dual.centre / dual.mean
-        g_of, dg = _limiter(delta, dual.delta0)
-        a_c, a_m = 1.0 - dg, g_of + dg * dual.centre / dual.mean
-        use = np.flatnonzero(np.abs(a_m) > 1e-4)
+        a_c, W = dual.weights
+        use = _used(W)
         if not use.size:
             grad = extended_gradient(self.density, vertices, h * GRADIENT_STEP, self._bounds)
             grad.reshape(-1, d)[dual.screened] *= a_c[:, None]
             return grad, dH
         # the vertices and the Gauss points of the mean in one evaluation of the gradient
         xi = self._nodes(dual.screened[use])
-        if dual.points is not None:
-            gauss = dual.points[:, use]
-        else:
-            V = vertices.reshape(-1, d)[dual.screened[use]]
-            gauss = V + _offsets(dual.hessians[use], xi, h)
+        gauss = dual.points[:, use]
         both = extended_gradient(self.density, np.concatenate([vertices.reshape(-1, d), gauss.reshape(-1, d)]),
                                  h * GRADIENT_STEP, self._bounds)
         nv = grid.size
         grad = both[:nv].reshape(vertices.shape)
-        g = both[nv:].reshape(xi.shape)
+        g = both[nv:].reshape(xi.shape) * W[:, use, None]
         flat_g = grad.reshape(-1, d)
         flat_g[dual.screened] *= a_c[:, None]
-        g_mean = _gauss_sum(g)
-        dH_mean = _gauss_sum(g[:, :, :, None] * (h * xi)[:, :, None, :])
-        flat_g[dual.screened[use]] += a_m[use, None] * g_mean / 2**d
-        dH[use] = a_m[use, None, None] * dH_mean / 2**d
+        flat_g[dual.screened[use]] += _gauss_sum(g)
+        dH[use] = _gauss_sum(g[:, :, :, None] * (h * xi)[:, :, None, :])
         return grad, dH

@@ -186,7 +186,7 @@ class Problem:
         grid = self.grid
         with np.errstate(over="ignore"):  # a density of 1e-300 at a vertex: the step is then not finite, and said so
             weight = state.field.source / grid.dim / state.rho
-        if self.averager is not None and state.dual.weights is not None:
+        if self.averager is not None and self.averager.compiled:
             beta, c = self.averager.drift(state.vertices, state.dual, weight, self._normal)
             return beta.reshape(grid.shape + (grid.dim,)), (state.dual.screened, c)
         if self.averager is not None:
