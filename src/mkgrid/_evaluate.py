@@ -482,6 +482,7 @@ def _blend(rho, screened, values, shape, delta0_in, delta0_face, steepness2, cen
     half = q // 2
     spread = delta0_in - delta0_face
     idx = np.empty(d, dtype=np.int64)
+    Dk = np.empty(d)
     averaged = 0
     for r in range(screened.size):
         s = values[0, r]
@@ -500,9 +501,8 @@ def _blend(rho, screened, values, shape, delta0_in, delta0_face, steepness2, cen
         # the face steepness from the vertex's own Gauss values (averaging.DualCellAverage._face_steepness)
         _unravel(shape, screened[r], idx)
         steep = 0.0
-        best = -1
-        best_D = 0.0
         for k in range(d):
+            Dk[k] = 0.0
             if idx[k] != 0 and idx[k] != shape[k] - 1:
                 continue
             D = 0.0
@@ -512,9 +512,8 @@ def _blend(rho, screened, values, shape, delta0_in, delta0_face, steepness2, cen
                 else:
                     D = D - values[j, r]
             D = D / half / c  # relative to the point value first: c * c underflows for a density of 1e-170
-            t = 0.75 * D * D
-            if t > steep:
-                steep, best, best_D = t, k, D
+            Dk[k] = D
+            steep = steep + 0.75 * D * D
         e = delta0_in - spread * steep / (steep + steepness2)
         delta = 1.0 - c / mu
         # the limiter g = delta^5 / (delta^4 + delta0^4), its derivatives in delta and delta0
@@ -531,11 +530,11 @@ def _blend(rho, screened, values, shape, delta0_in, delta0_face, steepness2, cen
         delta0[r] = e
         a_c[r] = 1.0 - dg - E * 2.0 * steep / c
         w = (g + dg * c / mu) / q
-        dsteep = 1.5 * best_D / c / half
         for j in range(q):
-            W[j, r] = w
-            if best >= 0:
-                W[j, r] = w + E * (dsteep if (j >> (d - 1 - best)) & 1 else -dsteep)
+            ds = 0.0
+            for k in range(d):
+                ds = ds + (Dk[k] if (j >> (d - 1 - k)) & 1 else -Dk[k])
+            W[j, r] = w + E * (1.5 * ds / c / half)
         if abs(delta) > e:
             averaged += 1
     return averaged

@@ -442,10 +442,12 @@ class DualCellAverage:
         r"""The face steepness :math:`s = (N/\rho'(x'_i))^2` of the screened vertices from their own Gauss values
         ``values`` (``(2**d, m)``), and its derivative with respect to them (``(2**d, m)``); zero off the faces.
 
-        :math:`N = \tfrac{\sqrt3}{2}|D_k|`, :math:`D_k` the mean of the Gauss values on the inner side of the half
-        cell across face axis :math:`k` minus the mean on the face side (the largest over the vertex's face axes):
-        for a density linear along the normal, a quarter of its change over the moved cell, as the screening's
-        estimate from the inner neighbour's point value.  Why from the vertex's own Gauss points: the residual
+        :math:`N^2 = \tfrac34\sum_k D_k^2`, :math:`D_k` the mean of the Gauss values on the inner side of the half
+        cell across face axis :math:`k` minus the mean on the face side, summed over the vertex's face axes (one,
+        or two or three on an edge or corner: a sum, not the largest, which has a kink where two are equal, as
+        at the corners of a density symmetric about the diagonal): for a density linear along the normal, a
+        quarter of its change over the moved cell, as the screening's estimate from the inner neighbour's point
+        value.  Why from the vertex's own Gauss points: the residual
         then depends on the potential only through :math:`x'_i` and :math:`\bar H_i`, whose derivatives the
         Newton matrix holds; through the neighbour's moved vertex it reached the potential two vertices in along
         the normal, outside the stencil, and Newton converged linearly (Example 3 at 32^2: rate 0.06, 5 fine
@@ -458,11 +460,9 @@ class DualCellAverage:
         dsteep = np.zeros(values.shape)
         for k in range(d):
             face = (idx[k] == 0) | (idx[k] == self.grid.cells[k])
-            D = (sign[:, k] @ values) / 2 ** (d - 1) / centre  # relative first: centre**2 may underflow
-            s = 0.75 * D * D
-            better = face & (s > steep)
-            steep[better] = s[better]
-            dsteep[:, better] = sign[:, k, None] * (1.5 * D / centre / 2 ** (d - 1))[better]
+            D = np.where(face, (sign[:, k] @ values) / 2 ** (d - 1) / centre, 0.0)  # relative: centre**2 underflows
+            steep = steep + 0.75 * D * D
+            dsteep = dsteep + sign[:, k, None] * (1.5 * D / centre / 2 ** (d - 1))
         return steep, dsteep
 
     def _blend_numpy(self, rho: np.ndarray, screened: np.ndarray, values: np.ndarray):
