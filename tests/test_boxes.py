@@ -322,3 +322,20 @@ def test_coarse_to_fine_semi_coarsens_once_an_axis_runs_out():
     direct = mkgrid.solve(density, n=(128, 8), box=((0, 16), (0, 1)), tol=1e-10, nested=False)
     assert nested.converged and direct.converged and nested.coarse_history
     assert np.abs(nested.vertices - direct.vertices).max() < 1e-6
+
+
+@pytest.mark.parametrize("dim, n, L", [(2, 32, 1000.0), (2, 32, 1e-3), (3, 8, 300.0)])
+def test_a_scaled_box_gives_the_scaled_grid_with_multigrid(dim, n, L):
+    """The problem on the box [0, L]^d is the unit box's scaled by L: the same Newton steps and the vertices times
+    L.  The multigrid null-space step's shift scales with the operator's smallest eigenvalue (1/L^2); an absolute
+    shift (before 2026-12-14) took 9 linear-rate steps at L = 100 and ended max_iterations at L = 1000."""
+    def rho(*x):
+        return 1 + 5 * np.exp(-((x[0] - 0.3) ** 2 + (x[1] - 0.6) ** 2) / 0.05) + (2 * x[2] if dim == 3 else 0)
+
+    unit = mkgrid.solve(rho, n=n, dim=dim, linear_solver="multigrid")
+    box = mkgrid.solve(lambda *x: rho(*(xi / L for xi in x)), n=n, dim=dim, box=((0.0, L),) * dim,
+                       linear_solver="multigrid")
+    assert unit.converged and box.converged
+    assert len(box.history) == len(unit.history)
+    assert np.abs(box.vertices / L - unit.vertices).max() < 1e-7
+    assert box.estimate.error / L == pytest.approx(unit.estimate.error, rel=1e-4)

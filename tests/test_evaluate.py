@@ -239,12 +239,13 @@ def test_blend_of_values_that_underflow_or_vanish_gives_zero_not_an_exception():
     g = Grid(4, 2)
     avg = DualCellAverage(g, Density(lambda x, y: 1 + x, 2))
     rho = np.ones(g.shape)
-    rows = np.array([0, 1, 2, 12])  # corner, face, face, interior
-    rho.reshape(-1)[rows] = [1e-170, 5e-320, 1.0, 1.0]
+    rows = np.array([0, 1, 2, 3, 12])  # corner, face, face, face, interior
+    rho.reshape(-1)[rows] = [1e-170, 5e-320, 1.0, 1e-300, 1.0]
     values = np.ones((4, rows.size))
     values[:, 0] = [1e-170, 2e-170, 1e-170, 2e-170]  # a steep corner of tiny values
     values[:, 2] = 0.0  # a mean of 0
-    values[:, 3] = [0.9, 1.1, 0.95, 1.2]
+    values[:, 3] = [1e-4, 2e-4, 1e-4, 2e-4]  # 1e-300 beside 1e-4: the steepness overflows, its limit is taken
+    values[:, 4] = [0.9, 1.1, 0.95, 1.2]
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         a_rho, b_rho = rho.copy(), rho.copy()
@@ -255,6 +256,7 @@ def test_blend_of_values_that_underflow_or_vanish_gives_zero_not_an_exception():
     assert 1e-170 < a_rho.reshape(-1)[0] < 2e-170  # the tiny steep corner: between its point value and its mean
     assert 0.9 < a_rho.reshape(-1)[1] < 1.0  # a subnormal point value beside a mean of 1: the mean takes over
     assert a[3][0] < 0.3  # the tiny corner still reads as steep: relative, not absolute
+    assert a[3][3] == b[3][3] == 0.05 and 1e-4 < a_rho.reshape(-1)[3] < 2e-4  # the steep limit: face_delta0
     for x, y in zip(a[4], b[4]):
         assert np.all(np.isfinite(x)) and np.allclose(x, y, rtol=1e-12, atol=0)
         assert np.all(x[..., 2] == 0)

@@ -213,3 +213,19 @@ def test_a_tangled_message_also_counts_the_vertices_outside():
     assert r.status == "tangled"
     outside = r.diagnostics.outside_vertices
     assert outside > 0 and f"and {outside} vertices lie outside the box" in r.message
+
+
+@pytest.mark.parametrize("expr", ["1e-200+x**2", "1e-300+x*y", "1e-300+x"])
+def test_a_density_of_1e_minus_300_beside_order_one_ends_in_a_status(expr):
+    """A point value of 1e-300 beside Gauss values of 1e-4 on a face: the steepness (their ratio squared) overflows.
+    It is the steep limit (face_delta0), not NaN: the screening still screens the vertex and the blend stays finite
+    (before 2026-12-14: NonFiniteIterate escaped from the first evaluation as a traceback)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        warnings.simplefilter("ignore", UnderResolvedWarning)
+        r = mkgrid.solve(expr, n=16)
+    assert r.status in {s.value for s in mkgrid.Status}
+    assert r.converged and r.diagnostics.tangled_cells == 0 and r.diagnostics.outside_vertices == 0
+    if expr == "1e-300+x":  # the exact map x' = sqrt(s): the estimate covers the true error
+        true = np.abs(r.vertices[..., 0] - np.sqrt(r.grid.points[..., 0])).max()
+        assert true <= r.estimate.error <= 3 * true

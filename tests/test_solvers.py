@@ -1,5 +1,6 @@
 """Solvers: convergence to exact maps, agreement of methods and fast paths, symmetry, validation."""
 
+import json
 import math
 import time
 
@@ -328,11 +329,46 @@ def test_3d_z_independent_density_matches_2d(average):
     ({"n": 1}, r"n must be at least 2"),
     ({"n": 8.0}, r"n must be an integer"),
     ({"dim": 4}, r"dim must be 2 or 3"),
+    ({"dim": 2.0}, r"dim must be 2 or 3, got dim=2\.0"),
+    ({"method": "thesis", "lam_amp": "10"}, r"option lam_amp must be a number > 0, got '10'"),
+    ({"method": "thesis", "lam_amp": float("inf")}, r"option lam_amp must be a number > 0, got inf"),
+    ({"method": "thesis", "lam_damp": None}, r"option lam_damp must be a number > 0, got None"),
+    ({"method": ["newton"]}, r"unknown method \['newton'\]"),
+    ({"method": "thesis", "stopping": ["tight"]}, r"option stopping must be one of tight, thesis, got \['tight'\]"),
+    ({"linear_solver": ["direct"]}, r"option linear_solver must be one of auto, direct, multigrid"),
+    ({"box": "0,1,0,1"}, r"box must be a sequence of \(low, high\) pairs, one per axis, got '0,1,0,1'"),
+    ({"box": (0, 1, 0, 1)}, r"box must be a sequence of \(low, high\) pairs"),
+    ({"box": ((0, 1),)}, r"box must have 2 or 3 \(low, high\) pairs, got 1"),
 ])
 def test_option_validation(kwargs, match):
     kwargs = {"n": 8, **kwargs}
     with pytest.raises(InputError, match=match):
         mkgrid.solve(1, **kwargs)
+
+
+def test_numpy_typed_options_are_accepted_and_reported_as_plain_json():
+    r = mkgrid.solve("1+x*y", n=np.array(8), dim=np.int64(2), tol=np.float32(1e-6), maxiter=np.int64(20),
+                     nested=np.bool_(True))
+    assert r.converged and r.grid.cells == (8, 8)
+    report = json.loads(json.dumps(r.report()))  # no custom encoder
+    assert report["options"]["maxiter"] == 20 and report["options"]["nested"] is True
+    assert type(r.options.tol) is float and r.options.tol == pytest.approx(1e-6)
+    t = mkgrid.solve("1+x*y", n=8, method="thesis", lam=np.float32(1e3), maxiter=np.int64(400))
+    assert json.dumps(t.report())
+
+
+def test_a_loose_tol_has_its_iteration_error_in_the_estimate():
+    """tol = 1 stops at the interpolated solution of the grid of half the cells: the estimate, which compares the
+    two, saw none of that (0 before 2026-12-14, reported converged and resolved for a grid 0.007 off); it now adds
+    the vertex move of one more Newton step, and the grid of half the cells keeps its own tolerance."""
+    expr = "1+5*exp(-50*((x-0.3)**2+(y-0.6)**2))"
+    tight = mkgrid.solve(expr, n=16, tol=1e-11)
+    for tol in (1.0, 1e-2):
+        r = mkgrid.solve(expr, n=16, tol=tol)
+        off = np.abs(r.vertices - tight.vertices).max()
+        assert r.converged and r.estimate.error >= max(off, tight.estimate.error)
+    loose = mkgrid.solve(expr, n=16, tol=1.0)
+    assert loose.iterations == 0 and np.abs(loose.vertices - tight.vertices).max() > 5e-3
 
 
 @pytest.mark.parametrize("method", ["newton", "policy", "thesis"])

@@ -294,7 +294,8 @@ def _screen(rho, second_weight, face_weight, delta0_in, delta0_face, steepness2,
                             normal = s
                 q = normal / r
                 steep = q * q
-                d0 = delta0_in - (delta0_in - delta0_face) * steep / (steep + steepness2)
+                # an overflowing steepness (a density of 1e-200 beside 1e-4) is the steep limit, not NaN
+                d0 = delta0_in - (delta0_in - delta0_face) * (steep / (steep + steepness2) if steep < 1e300 else 1.0)
                 delta0[i, j, k] = d0
                 mask[i, j, k] = max(second, normal) > screen * d0 * r
 
@@ -514,7 +515,8 @@ def _blend(rho, screened, values, shape, delta0_in, delta0_face, steepness2, cen
             D = D / half / c  # relative to the point value first: c * c underflows for a density of 1e-170
             Dk[k] = D
             steep = steep + 0.75 * D * D
-        e = delta0_in - spread * steep / (steep + steepness2)
+        steep_limit = not steep < 1e300  # overflowed (a point value 1e-200 beside Gauss values 1e-4): the limit
+        e = delta0_face if steep_limit else delta0_in - spread * steep / (steep + steepness2)
         delta = 1.0 - c / mu
         # the limiter g = delta^5 / (delta^4 + delta0^4), its derivatives in delta and delta0
         d4 = delta**4.0
@@ -522,18 +524,19 @@ def _blend(rho, screened, values, shape, delta0_in, delta0_face, steepness2, cen
         den = d4 + e4
         g = delta * d4 / den
         dg = d4 * (d4 + 5 * e4) / (den * den)
-        E = mu * (-4.0 * e**3.0 * delta * d4 / (den * den)) * (-spread * steepness2 /
-                                                               ((steep + steepness2) * (steep + steepness2)))
+        E = 0.0 if steep_limit else mu * (-4.0 * e**3.0 * delta * d4 / (den * den)) * (
+            -spread * steepness2 / ((steep + steepness2) * (steep + steepness2)))
         rho[screened[r]] = c + g * mu
         centre[r] = c
         mean[r] = mu
         delta0[r] = e
-        a_c[r] = 1.0 - dg - E * 2.0 * steep / c
+        a_c[r] = 1.0 - dg - (0.0 if steep_limit else E * 2.0 * steep / c)
         w = (g + dg * c / mu) / q
         for j in range(q):
             ds = 0.0
-            for k in range(d):
-                ds = ds + (Dk[k] if (j >> (d - 1 - k)) & 1 else -Dk[k])
+            if not steep_limit:
+                for k in range(d):
+                    ds = ds + (Dk[k] if (j >> (d - 1 - k)) & 1 else -Dk[k])
             W[j, r] = w + E * (1.5 * ds / c / half)
         if abs(delta) > e:
             averaged += 1
@@ -660,7 +663,7 @@ def _screen_rows_2d(rho, second_weight, face_weight, delta0_in, delta0_face, ste
                     normal = s
             q = normal / r
             steep = q * q
-            d = delta0_in - (delta0_in - delta0_face) * steep / (steep + steepness2)
+            d = delta0_in - (delta0_in - delta0_face) * (steep / (steep + steepness2) if steep < 1e300 else 1.0)
             d0[i, j] = d
             mask[i, j] = max(second, normal) > screen * d * r
     # the neighbour growth of _grow (edge padding), counted first so that the outputs are allocated once

@@ -375,7 +375,9 @@ class DualCellAverage:
             face[-1] = np.maximum(face[-1], np.abs(np.take(rho, -2, axis=k) - np.take(rho, -1, axis=k)) / 4)
         # delta0 falls towards face_delta0 where the density changes steeply across a face
         steep = (normal / rho) ** 2
-        delta0 = self.delta0 - (self.delta0 - self.face_delta0) * steep / (steep + FACE_STEEPNESS**2)
+        with np.errstate(over="ignore", invalid="ignore"):  # an overflowing steepness is the steep limit
+            delta0 = self.delta0 - (self.delta0 - self.face_delta0) * np.where(
+                steep < 1e300, steep / (steep + FACE_STEEPNESS**2), 1.0)
         mask = np.maximum(second, normal) > self.screen * delta0 * rho
         if mask.any():
             grown = np.pad(mask, 1, mode="edge")
@@ -477,16 +479,22 @@ class DualCellAverage:
         bad = ~((centre > 0) & (mean > 0) & (mean < np.inf))
         c, m, v = (np.where(bad, 1.0, centre), np.where(bad, 1.0, mean), np.where(bad, 1.0, values)) if bad.any() \
             else (centre, mean, values)
-        steep, dsteep = self._face_steepness(screened, c, v)
+        with np.errstate(over="ignore", invalid="ignore"):
+            steep, dsteep = self._face_steepness(screened, c, v)
         s2 = FACE_STEEPNESS**2
         spread = self.delta0 - self.face_delta0
-        delta0 = self.delta0 - spread * steep / (steep + s2)
+        # an overflowing steepness (a point value 1e-200 beside Gauss values 1e-4) is the steep limit: face_delta0,
+        # no derivative through it
+        limit = ~(steep < 1e300)
+        steep, dsteep = np.where(limit, 0.0, steep), np.where(limit, 0.0, dsteep)
+        delta0 = np.where(limit, self.face_delta0, self.delta0 - spread * steep / (steep + s2))
         delta = 1.0 - c / m
         g, dg = _limiter(delta, delta0)
         d4, e4 = delta**4, delta0**4
         den = d4 + e4
         # dg/d delta0 times d delta0 / d steepness, times the mean: the face's steepness term
         E = m * (-4.0 * delta0**3 * delta * d4 / (den * den)) * (-spread * s2 / ((steep + s2) * (steep + s2)))
+        E[limit] = 0.0
         value = c + g * m
         a_c = 1.0 - dg - E * 2.0 * steep / c
         W = (g + dg * c / m) / 2**d + E * dsteep

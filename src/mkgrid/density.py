@@ -39,7 +39,7 @@ import numpy as np
 
 from . import _pointwise
 from .errors import InputError, MassQuadratureWarning
-from .grid import as_box
+from .grid import as_box, as_dim
 
 __all__ = ["Density", "MassResult", "as_density", "gauss_legendre_mass"]
 
@@ -376,8 +376,7 @@ class Density:
                  thread_safe: bool = False):
         if not callable(function):
             raise InputError(f"density must be callable, an expression string or an example number, got {function!r}")
-        if dim not in (2, 3):
-            raise InputError(f"dim must be 2 or 3, got dim={dim!r}")
+        dim = as_dim(dim)
         self.function = function
         self.dim = dim
         self.name = name or getattr(function, "__name__", "density")

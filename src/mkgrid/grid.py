@@ -33,10 +33,17 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["Grid", "as_box", "axis_scales", "check_vertices", "reflect_into_box", "refine_cubic", "UNIT"]
+__all__ = ["Grid", "as_box", "as_dim", "axis_scales", "check_vertices", "reflect_into_box", "refine_cubic", "UNIT"]
 
 #: the unit interval, the default extent of every axis
 UNIT = (0.0, 1.0)
+
+
+def as_dim(dim) -> int:
+    """``dim`` checked to be the integer 2 or 3 (a NumPy integer too; not 2.0 or True), as a Python int."""
+    if isinstance(dim, bool) or not isinstance(dim, (int, np.integer)) or dim not in (2, 3):
+        raise InputError(f"dim must be 2 or 3, got dim={dim!r}")
+    return int(dim)
 
 
 def as_box(box, dim: int | None = None, *, name: str = "box") -> tuple[tuple[float, float], ...]:
@@ -85,8 +92,10 @@ class Grid:
     """
 
     def __init__(self, n, dim: int | None = None, box=None):
-        if dim is not None and dim not in (2, 3):
-            raise InputError(f"dim must be 2 or 3, got dim={dim!r}")
+        if dim is not None:
+            dim = as_dim(dim)
+        if isinstance(n, np.ndarray) and n.ndim == 0:  # a 0-d array is its number
+            n = n.item()
         if _is_int(n):
             n_seq = None
         elif isinstance(n, Sequence) and not isinstance(n, str) or isinstance(n, np.ndarray):

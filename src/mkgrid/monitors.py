@@ -42,7 +42,7 @@ import numpy as np
 
 from .density import Density, real_values
 from .errors import InputError
-from .grid import as_box
+from .grid import as_box, as_dim
 from .sources import (
     TensorSpline,
     _check_lattice_memory,
@@ -147,8 +147,8 @@ def _samples_of(f, *, samples, box, dim) -> tuple[np.ndarray, tuple, str]:
     """``f`` sampled at the vertices of a uniform lattice: the values, the box and a label."""
     from .expression import compile_expression
 
-    if dim is not None and dim not in (2, 3):
-        raise InputError(f"dim must be 2 or 3, got dim={dim!r}")
+    if dim is not None:
+        dim = as_dim(dim)
     if isinstance(f, tuple) and len(f) == 2:
         points = np.asarray(f[0])
         if dim is not None and points.ndim == 2 and points.shape[1] != dim:

@@ -40,7 +40,7 @@ from ..controls import ControlField
 from ..errors import InputError
 from ..grid import Grid
 from ..linalg import LinearSolverError
-from ..solvers.newton import NULL_SPACE_SHIFT, iterate
+from ..solvers.newton import iterate, null_space_shift
 from ..solvers.problem import NonFiniteIterate, Problem, State, Timer
 from ..solvers.result import Outcome
 from ..solvers.status import Status
@@ -172,16 +172,16 @@ class Level:
         finally:
             self.problem.timer.solve += time.perf_counter() - t
         mean = self.mean(y)
-        return y - mean, -NULL_SPACE_SHIFT * mean
+        return y - mean, -null_space_shift(self.grid) * mean
 
     def step(self, st: LocalState, opts, rhs: np.ndarray, rtol: float):
         """The null-space step of the multigrid path of :func:`mkgrid.solvers.newton._null_space_step`, distributed."""
         problem = self.problem
         self._last_monotone = None
         if opts.linearize_density:
-            K, M = problem.newton_matrices(st.state, shift=NULL_SPACE_SHIFT)
+            K, M = problem.newton_matrices(st.state, shift=null_space_shift(self.grid))
         else:
-            K, M = problem.matrix(st.state, shift=NULL_SPACE_SHIFT), None
+            K, M = problem.matrix(st.state, shift=null_space_shift(self.grid)), None
         # one rank's exact matrix may equal its monotone one and another's not: the V-cycle's matrix is M wherever any
         # rank has one (K's values on the ranks where they coincide)
         separate = self.any(M is not None)
@@ -204,7 +204,7 @@ class Level:
         problem.timer.setup += setup
         problem.timer.solve += time.perf_counter() - t - setup
         mean = self.mean(y)
-        return y - mean, -NULL_SPACE_SHIFT * mean
+        return y - mean, -null_space_shift(self.grid) * mean
 
     def destroy(self) -> None:
         self.solver.destroy()

@@ -16,7 +16,7 @@ from .._optional import available
 from ..density import Density, as_density, sample_ndim
 from ..diagnostics import cell_mass_error, diagnose
 from ..errors import InputError, UnderResolvedWarning
-from ..grid import Grid, refine_cubic
+from ..grid import Grid, as_box, refine_cubic
 from ..linalg import make_linear_solver, preload
 from ..stencils import monotone_violations
 from .continuation import continuation
@@ -120,7 +120,9 @@ def _nested_solve(grid: Grid, density: Density, opts, timer: Timer, coarse_histo
     v = np.zeros(grids[0].shape) if v0 is None else v0
     for i, g in enumerate(grids):
         below = len(grids) - 1 - i
-        tol = opts.tol if below == 0 else max(opts.tol, _estimate_tol(g) if below == 1 else opts.coarse_tol)
+        # the level N/2 to its own tolerance whatever the finest's: it gives the error estimate (with the finest's
+        # tol = 1 both levels stopped at the identity, and the estimate was 0 for a grid a third of a cell off)
+        tol = opts.tol if below == 0 else (_estimate_tol(g) if below == 1 else max(opts.tol, opts.coarse_tol))
         v, (out, solver) = None, _solve_level(g, density, replace(opts, tol=tol), v, timer)
         # a finished level keeps only what the error estimate and follow read (v and the vertices), and its linear
         # solver lets go of its hierarchy: no level's data outlives it (issue 12; docs/method.md, "Memory")
@@ -177,6 +179,42 @@ def _estimate(grid: Grid, density: Density, opts, timer: Timer, levels: list, fi
     return None
 
 
+#: a Newton/policy solve to a tol above this multiple of the default tolerance has its iteration error estimated too
+#: (:func:`_with_iteration_error`); below it, the iteration error is far under the discretisation error
+LOOSE_TOL_FACTOR = 10.0
+
+
+def _with_iteration_error(estimate, grid: Grid, density: Density, opts, out, timer: Timer):
+    r"""``estimate`` with the iteration error of a solve stopped at a loose ``tol`` added: the largest vertex move of
+    one more Newton step.
+
+    Why: the estimate compares the grid with the solution on N/2 cells, so it sees the discretisation error only.
+    At the default tolerance the iteration error is far smaller; at a tol the user chose loose it is not (``tol=1``
+    at 16^2 stopped at the interpolated coarse solution, whose estimate was 0 for a grid a third of a cell off).
+    The step is taken only above :data:`LOOSE_TOL_FACTOR` times the default tolerance: one assembly and linear
+    solve, where the user asked for a cheap solve.
+    """
+    if estimate is None or not isinstance(opts, NewtonOptions) or \
+            opts.tol <= LOOSE_TOL_FACTOR * default_tol(max(grid.cells)):
+        return estimate
+    from ..stencils import gradient
+    from .newton import SerialLevel
+
+    problem = Problem(grid, density, timer, average=opts.average_density)
+    level = SerialLevel(problem, linear_solver(opts.linear_solver, grid))
+    st = problem.evaluate(out.state.v)
+    try:
+        dv, _ = level.step(st, opts, (out.kappa - st.value).reshape(-1), 1e-6)
+    except ArithmeticError as exc:  # a linear solver failure, a non-finite iterate: the estimate is then not known
+        log.info("the iteration error of tol=%g could not be estimated (%s)", opts.tol, exc)
+        return None
+    moved = float(np.max(np.abs(gradient(dv.reshape(grid.shape), grid.spacing)))) if np.all(np.isfinite(dv)) \
+        else float("inf")
+    if not np.isfinite(moved):
+        return None
+    return replace(estimate, error=estimate.error + moved)
+
+
 def _usable(out, st, diagnostics) -> tuple[Status, str]:
     """The final status: an iteration that met its tolerance converged only if the grid is usable."""
     status = Status(out.status)
@@ -201,8 +239,11 @@ def _peak_memory_mib() -> float:
 
 def _dimension(density, n, box) -> int:
     """The dimension a solve's arguments imply: the box's, ``n``'s, the example's or density's, else 2."""
-    if box is not None and hasattr(box, "__len__"):
-        return len(box)
+    if box is not None:
+        # validated here, so that a flat or string box is named as the box, not as a dimension of its length
+        return len(as_box(box))
+    if isinstance(n, np.ndarray) and n.ndim == 0:
+        n = n.item()
     if not isinstance(n, (int, np.integer)) and hasattr(n, "__len__"):
         if len(n) not in (2, 3):
             raise InputError(f"n must be one integer or one per axis (2 or 3 of them), got n={n!r}")
@@ -284,6 +325,7 @@ def solve(density=1, *, n=80, dim: int | None = None, box=None, method: str = "n
         out, solver, levels = _run(grid, unit, method, opts, timer, coarse_history, v0=v0)
         # an estimate of the discretisation error only means something for a solved discrete system
         estimate = _estimate(grid, unit, opts, timer, levels, out.state.vertices) if out.converged else None
+        estimate = _with_iteration_error(estimate, grid, unit, opts, out, timer)
     wall = time.perf_counter() - t0
     timings = {"normalisation": t_norm, "startup": t_start, "wall_time": wall}
     return _result(grid, method, opts, unit, out, solver, coarse_history, estimate, timer, timings,

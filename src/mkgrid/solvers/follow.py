@@ -64,6 +64,7 @@ from .driver import (
     _solve_level,
     _startup,
     _threads,
+    _with_iteration_error,
     linear_solver,
 )
 from .estimate import estimate_error
@@ -208,6 +209,7 @@ def _frames(frames: Iterator, *, n, dim, box, method: str, extrapolate: bool, op
                     coarse_out, _, _ = _nested_solve(coarse, unit, coarse_opts, timer, [])
                 if coarse_out.converged:
                     estimate = estimate_error(out.state.vertices, coarse_out.state.vertices, grid, coarse)
+            estimate = _with_iteration_error(estimate, grid, unit, opts, out, timer)
             wall = time.perf_counter() - t0
             timings = {"normalisation": t_norm, "startup": t_start if index == 0 else 0.0, "wall_time": wall,
                        "fine_iterations": t_fine}

@@ -15,7 +15,7 @@ from .problem import NonFiniteIterate, Problem, State, rms
 from .result import IterationRecord, Outcome
 from .status import Status
 
-__all__ = ["policy_iteration", "iterate", "SerialLevel", "NULL_SPACE_SHIFT", "MIN_STEP"]
+__all__ = ["policy_iteration", "iterate", "SerialLevel", "NULL_SPACE_SHIFT", "null_space_shift", "MIN_STEP"]
 
 log = logging.getLogger(__name__)
 
@@ -221,9 +221,23 @@ def _forcing(res_max: float, tol: float) -> float:
 FORCING_MAX = 3e-2
 
 
-#: shift of the multigrid variant of the null-space step (operator scale: the
-#: smallest non-zero eigenvalue of L_A is about pi^2/d ~ 3)
+#: shift of the multigrid variant of the null-space step on the unit box, relative to the operator (the smallest
+#: non-zero eigenvalue of L_A is about pi^2/d ~ 3 there); on a box it is scaled with that eigenvalue
+#: (:func:`null_space_shift`)
 NULL_SPACE_SHIFT = 1e-3
+
+
+def null_space_shift(grid) -> float:
+    r"""The shift :math:`\varepsilon` of the null-space step on ``grid``: :data:`NULL_SPACE_SHIFT` over the square
+    of the box's longest side.
+
+    Why scaled: the smallest non-zero eigenvalue of :math:`L_A` is about :math:`\pi^2/(d L^2)` on a box of
+    longest side :math:`L`, and the step is exact up to :math:`\varepsilon/\lambda_1`.  An absolute shift (as
+    before 2026-12-14) made that ratio :math:`3\cdot10^{-4} L^2`: on a box 1000 wide the step was mostly the shift's
+    error, and Newton ended ``max_iterations`` where the unit box converged in 3 steps.
+    """
+    longest = float(np.max(np.asarray(grid.spacing) * np.asarray(grid.cells)))
+    return NULL_SPACE_SHIFT / (longest * longest)
 
 
 #: a factorisation from an earlier Newton step on the same grid is reused as the preconditioner of at most this
@@ -307,11 +321,11 @@ def _null_space_step(problem: Problem, st: State, opts, solver, rhs, rtol, carry
     # the last multigrid solve's matrix lies in the hierarchy the new one is assembled into: it goes first
     carry.krylov = None
     exact = solver.name == "direct"
-    shift = 0.0 if exact else NULL_SPACE_SHIFT
+    shift = 0.0 if exact else null_space_shift(problem.grid)
     if not exact and opts.linearize_density and problem._constants is not None and \
             getattr(solver, "stencil_format", False):
-        y1, carry.krylov = _stencil_step(problem, st, solver, rhs, rtol)
-        return _shifted_step(y1) + (carry,)
+        y1, carry.krylov = _stencil_step(problem, st, solver, rhs, rtol, shift)
+        return _shifted_step(y1, shift) + (carry,)
     if opts.linearize_density and exact:
         K = problem.newton_matrix(st, pin=True)  # the direct solver never reads the monotone matrix
     elif opts.linearize_density:
@@ -334,13 +348,14 @@ def _null_space_step(problem: Problem, st: State, opts, solver, rhs, rtol, carry
             problem.timer.solve += time.perf_counter() - t
         return _pinned_step(problem, Y) + (carry,)
     y1, carry.krylov = _krylov_step(problem, solver, K, M, rhs, rtol)
-    return _shifted_step(y1) + (carry,)
+    return _shifted_step(y1, shift) + (carry,)
 
 
-def _shifted_step(y1: np.ndarray):
-    """``(dv, dk)`` from the multigrid solver's solution ``y1`` of the shifted system (its mean removed)."""
+def _shifted_step(y1: np.ndarray, shift: float):
+    """``(dv, dk)`` from the multigrid solver's solution ``y1`` of the system shifted by ``shift`` (its mean
+    removed)."""
     mean = float(np.mean(y1))
-    return y1 - mean, -NULL_SPACE_SHIFT * mean
+    return y1 - mean, -shift * mean
 
 
 def _pinned_step(problem: Problem, Y: np.ndarray):
@@ -377,7 +392,7 @@ def _chord_step(problem: Problem, solver, rhs, rtol, carry):
         return None
     finally:
         problem.timer.solve += time.perf_counter() - t
-    return _shifted_step(y1)
+    return _shifted_step(y1, null_space_shift(problem.grid))
 
 
 def _krylov_step(problem: Problem, solver, K, M, rhs, rtol):
@@ -402,7 +417,7 @@ def _krylov_step(problem: Problem, solver, K, M, rhs, rtol):
     return y, solve
 
 
-def _stencil_step(problem: Problem, st: State, solver, rhs, rtol):
+def _stencil_step(problem: Problem, st: State, solver, rhs, rtol, shift: float):
     r"""The multigrid null-space step of :func:`_null_space_step` with the matrices in the stencil format.
 
     The monotone matrix is assembled into the hierarchy's finest level (:meth:`Problem.newton_stencils`,
@@ -413,5 +428,4 @@ def _stencil_step(problem: Problem, st: State, solver, rhs, rtol):
     that gave it.
     """
     # no reference to the matrices here: where K fails, _krylov_step lets its values go
-    return _krylov_step(problem, solver, *problem.newton_stencils(st, solver.stencil_buffer, shift=NULL_SPACE_SHIFT),
-                        rhs, rtol)
+    return _krylov_step(problem, solver, *problem.newton_stencils(st, solver.stencil_buffer, shift=shift), rhs, rtol)

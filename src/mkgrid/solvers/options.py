@@ -14,9 +14,30 @@ __all__ = ["NewtonOptions", "ThesisOptions", "METHODS", "default_tol", "make_opt
 
 def _check_positive(name, value, *, integer=False):
     number = (int, np.integer) if integer else (int, float, np.floating, np.integer)
-    if isinstance(value, bool) or not isinstance(value, number) or not np.isfinite(value) or value <= 0:
+    # an int too large for a float (maxiter=10**30) is refused here, not by np.isfinite's TypeError
+    if isinstance(value, bool) or not isinstance(value, number) or not (-1e300 < value < 1e300) or \
+            not np.isfinite(float(value)) or value <= 0:
         kind = "an integer" if integer else "a number"
         raise InputError(f"option {name} must be {kind} > 0, got {value!r}")
+
+
+def _check_choice(name, value, choices) -> None:
+    """``value`` one of the strings ``choices`` (a list or a number is refused by name, not by a hashing error)."""
+    if not isinstance(value, str) or value not in choices:
+        raise InputError(f"option {name} must be one of {', '.join(choices)}, got {value!r}")
+
+
+def _plain(options) -> None:
+    """The validated option values of a frozen dataclass as plain Python numbers and bools (NumPy scalars are
+    accepted, but the result's report and its options must encode as JSON without a custom encoder)."""
+    for f in fields(options):
+        value = getattr(options, f.name)
+        if isinstance(value, np.bool_):
+            object.__setattr__(options, f.name, bool(value))
+        elif isinstance(value, np.integer):
+            object.__setattr__(options, f.name, int(value))
+        elif isinstance(value, np.floating):
+            object.__setattr__(options, f.name, float(value))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -78,9 +99,8 @@ class NewtonOptions:
         for name in ("linearize_density", "nested", "line_search", "average_density", "continuation"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise InputError(f"option {name} must be True or False, got {getattr(self, name)!r}")
-        if self.linear_solver not in LINEAR_SOLVERS:
-            raise InputError(f"option linear_solver must be one of {', '.join(LINEAR_SOLVERS)}, "
-                             f"got {self.linear_solver!r}")
+        _check_choice("linear_solver", self.linear_solver, LINEAR_SOLVERS)
+        _plain(self)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -124,11 +144,10 @@ class ThesisOptions:
     def __post_init__(self):
         from .thesis import STOPPING
 
-        if self.stopping not in STOPPING:
-            raise InputError(f"option stopping must be one of {', '.join(STOPPING)}, got {self.stopping!r}")
+        _check_choice("stopping", self.stopping, tuple(STOPPING))
         if self.tol is None:
             object.__setattr__(self, "tol", STOPPING[self.stopping].tol)
-        for name in ("lam", "lam_max", "lam_min", "tol"):
+        for name in ("lam", "lam_max", "lam_min", "tol", "lam_amp", "lam_damp"):
             _check_positive(name, getattr(self, name))
         _check_positive("maxiter", self.maxiter, integer=True)
         if not self.lam_amp > 1:
@@ -140,9 +159,8 @@ class ThesisOptions:
         if not self.lam_min <= self.lam <= self.lam_max:
             raise InputError(f"option lam={self.lam!r} must lie in [lam_min, lam_max] = "
                              f"[{self.lam_min}, {self.lam_max}]")
-        if self.linear_solver not in LINEAR_SOLVERS:
-            raise InputError(f"option linear_solver must be one of {', '.join(LINEAR_SOLVERS)}, "
-                             f"got {self.linear_solver!r}")
+        _check_choice("linear_solver", self.linear_solver, LINEAR_SOLVERS)
+        _plain(self)
 
     def reading(self):
         """The :class:`~mkgrid.solvers.thesis.Reading` of ``stopping``, with this ``tol``."""
@@ -162,7 +180,7 @@ def default_tol(n: int) -> float:
 
 def make_options(method: str, options: dict, n: int | None = None):
     """Validated options object of ``method`` from keyword arguments (``n`` resolves the default tol)."""
-    if method not in METHODS:
+    if not isinstance(method, str) or method not in METHODS:
         raise InputError(f"unknown method {method!r}: choose one of {', '.join(METHODS)}")
     cls = METHODS[method]
     names = {f.name for f in fields(cls)}
