@@ -260,6 +260,14 @@ def test_density_starting_with_minus(argv, capsys, tmp_path):
     assert json.loads((tmp_path / "report.json").read_text())["density"] == expr
 
 
+def test_box_starting_with_minus(capsys, tmp_path):
+    """--box -1,1,0,1 as written (argparse alone reads it as an option: 'expected one argument')."""
+    code, out, err = _run(capsys, "solve", "--density", "2+x", "--box", "-1,1,0,1", "--n", "8", "--out",
+                          str(tmp_path), "--no-plots")
+    assert code == 0, err
+    assert json.loads((tmp_path / "report.json").read_text())["box"] == [[-1.0, 1.0], [0.0, 1.0]]
+
+
 def test_density_missing_value_is_still_a_usage_error(capsys):
     code, out, err = _run(capsys, "solve", "--density", "--n", "8")
     assert code == 2 and out == ""

@@ -276,3 +276,36 @@ def test_complex_values_are_refused_not_truncated():
         mkgrid.solve(lambda x, y: 1 + x + 5j * y, n=8)
     real = Density(lambda x, y: (1 + x + 0j).real, 2)  # a real part taken by the caller is fine
     assert real.evaluate(np.array(0.5), np.array(0.0)) == 1.5
+
+
+@pytest.mark.parametrize("gradient, message", [
+    (lambda p: 1 / 0, r"gradient of density 'bump' failed on points shaped \(\d+, 2\): ZeroDivisionError"),
+    (lambda p: np.ones(3), r"gradient of density 'bump' must return an array shaped like its points \(\d+, 2\), "
+                           r"got \(3,\)"),
+    (lambda p: np.full(p.shape, np.nan), r"gradient of density 'bump' is not finite at x=0, y=0 \(\d+ bad points\)"),
+])
+def test_a_bad_user_gradient_is_named(gradient, message):
+    """A user's exact gradient is checked as the density is (before: a raw ZeroDivisionError, a numba TypingError,
+    or linear_solver_failed)."""
+    dens = Density(lambda x, y: 1 + x * y, 2, name="bump", gradient=gradient)
+    with pytest.raises(InputError, match=message):
+        mkgrid.solve(dens, n=8)
+
+
+def test_a_good_user_gradient_is_used_as_given():
+    exact = Density(lambda x, y: 1 + x * y, 2, gradient=lambda p: np.stack([p[..., 1], p[..., 0]], axis=-1))
+    p = np.array([[0.25, 0.5], [1.0, 0.0]])
+    assert np.array_equal(exact.gradient(p), [[0.5, 0.25], [0.0, 1.0]])
+    assert mkgrid.solve(exact, n=8).converged
+
+
+@pytest.mark.parametrize("points, message", [
+    (np.array([0.1, 0.2, 0.3]), r"points must be shaped \(\.\.\., 2\), got \(3,\)"),
+    (np.ones((5, 3)), r"points must be shaped \(\.\.\., 2\), got \(5, 3\)"),
+    (np.ones((5, 1)), r"points must be shaped \(\.\.\., 2\), got \(5, 1\)"),
+    ("abc", r"points must be an array of numbers shaped \(\.\.\., 2\)"),
+])
+def test_density_called_on_points_of_the_wrong_dimension_is_named(points, message):
+    """Before: a third coordinate was silently ignored, a missing one an IndexError."""
+    with pytest.raises(InputError, match=message):
+        Density(lambda x, y: 1 + x * y, 2)(points)

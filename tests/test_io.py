@@ -298,3 +298,21 @@ def test_write_outputs_failure_leaves_no_outputs(where, result2, tmp_path, monke
 
 def _raise(exc):
     raise exc
+
+
+def test_writers_name_the_users_file_not_the_temporary_one(result2, tmp_path):
+    """A missing folder or a folder given as the file is named before any work (as save_mesh does); an OS error
+    during the write names the user's path (before: FileNotFoundError on '.x.npz.<hex>.tmp')."""
+    from mkgrid.errors import InputError
+
+    with pytest.raises(InputError, match=r"cannot write '.*nope/x\.npz': the folder '.*nope' does not exist"):
+        io.save_npz(result2, tmp_path / "nope" / "x.npz")
+    (tmp_path / "d.vtk").mkdir()
+    with pytest.raises(InputError, match=r"cannot write '.*d\.vtk': it is a folder, not a file"):
+        io.save_vtk(result2, tmp_path / "d.vtk")
+    target = tmp_path / "full.npz"
+    with pytest.raises(OSError) as info:
+        with io.atomic_path(target) as tmp:
+            raise OSError(errno.ENOSPC, "No space left on device", str(tmp))
+    assert info.value.filename == str(target) and info.value.errno == errno.ENOSPC
+    assert list(tmp_path.iterdir()) == [tmp_path / "d.vtk"]

@@ -137,8 +137,6 @@ def test_default_cells_follow_the_mesh_size():
 
 def test_bad_meshes_are_named(tmp_path):
     tri = np.array([[0, 1, 2]])
-    with pytest.raises(InputError, match="mixes 2-D .* and 3-D"):
-        move_mesh(meshio.Mesh(np.eye(4, 3), [("triangle", tri), ("tetra", np.array([[0, 1, 2, 3]]))]), "1")
     with pytest.raises(InputError, match="no triangle, quad, tetra or hexahedron cells .*line"):
         move_mesh(meshio.Mesh(np.eye(3), [("line", np.array([[0, 1]]))]), "1")
     with pytest.raises(InputError, match=r"\d+ mesh points outside the box .* the first #\d+ at"):
@@ -242,3 +240,29 @@ def test_cli_move_report_folder_is_refused_before_any_work(tmp_path, capsys):
 def test_a_mesh_with_no_points_is_named():
     with pytest.raises(InputError, match="mesh has no points"):
         move_mesh(meshio.Mesh(np.zeros((0, 2)), [("triangle", np.zeros((0, 3), dtype=int))]), "1", n=8)
+
+
+@pytest.mark.parametrize("cells", ["tetra", "hexahedron"])
+def test_a_3d_mesh_with_its_boundary_faces_is_moved(tmp_path, cells):
+    """mkgrid's own 3-D mesh output carries its boundary faces (triangles or quads) beside the tetrahedra or
+    hexahedra, as Gmsh's meshes do: they are moved with the points and kept, the elements checked (before
+    2026-12-14 every such mesh was refused as mixing 2-D and 3-D elements)."""
+    from mkgrid.cli import main as cli
+
+    src = tmp_path / "cube.msh"
+    assert cli(["solve", "--example", "4", "--n", "4", "--no-plots", "--mesh-cells", cells, "--mesh", str(src),
+                "--out", str(tmp_path / "o")]) == 0
+    mesh = meshio.read(src)
+    faces = {"tetra": "triangle", "hexahedron": "quad"}[cells]
+    assert {b.type for b in mesh.cells} >= {cells, faces}
+    moved = move_mesh(mesh, "1 + 3*x*y*z", n=8)
+    assert moved.inverted == 0 and not moved.refused
+    assert [b.type for b in moved.mesh.cells] == [b.type for b in mesh.cells]
+    n_elements = sum(len(b.data) for b in mesh.cells if b.type == cells)
+    assert moved.after.cells == n_elements  # the faces are not measured as elements
+    # a boundary face's points stay on their face of the cube (its own constant coordinate)
+    face = next(b.data for b in moved.mesh.cells if b.type == faces)
+    P, Q = mesh.points[face], moved.mesh.points[face]
+    on = np.isclose(P, 0.0, atol=1e-12) | np.isclose(P, 1.0, atol=1e-12)
+    assert np.all(Q[on] == P[on]) and np.abs(Q - P).max() > 1e-3
+    assert cli(["move", str(src), "--density", "1 + 3*x*y*z", "--n", "8", "--out", str(tmp_path / "m.vtu")]) == 0

@@ -153,6 +153,9 @@ def test_a_grid_that_left_the_box_defines_no_map(boxed):
     v[3, 3, 1] = 1.5  # a vertex outside [0, 2] x [0, 1]
     bad = replace(boxed, vertices=v, status=mkgrid.Status.LEFT_BOX,
                   diagnostics=replace(boxed.diagnostics, outside_vertices=1))
-    with pytest.raises(ValueError, match=r"this result \(left_box\) has 1 vertices outside the box"):
-        bad.map(np.array([[0.5, 0.5]]))
+    from mkgrid.errors import RefusedOutputError
+
+    for call in (bad.map, bad.inverse_map):  # refused, as mkgrid move refuses such a result
+        with pytest.raises(RefusedOutputError, match=r"this result \(left_box\) has 1 vertices outside the box"):
+            call(np.array([[0.5, 0.5]]))
     assert np.allclose(boxed.map(boxed.grid.points), boxed.vertices, atol=1e-12)

@@ -51,8 +51,8 @@ __all__ = ["main", "run", "build_parser"]
 
 PROG = "mkgrid"
 
-#: options whose value is an expression, which may start with "-" (``--density -x+2``)
-_EXPRESSION_OPTIONS = ("--density", "--of")
+#: options whose value may start with "-": an expression (``--density -x+2``) or a box (``--box -1,1,0,1``)
+_EXPRESSION_OPTIONS = ("--density", "--of", "--box")
 
 #: --mesh cell types
 MESH_CELLS = ("quad", "triangle", "hexahedron", "tetra")
@@ -559,7 +559,8 @@ def _reproduce(args) -> int:
 
 
 def _join_expression_values(argv: list[str], option_strings) -> list[str]:
-    """Rewrite ``--density VALUE`` as ``--density=VALUE`` when VALUE starts with "-" (``-x+2``).
+    """Rewrite ``--density VALUE`` as ``--density=VALUE`` when VALUE starts with "-" (``-x+2``; also ``--of`` and
+    ``--box -1,1,0,1``).
 
     argparse would read such a value as an option; a value that is one of the
     parser's options (``--density --n 8``) is left alone for argparse to report.

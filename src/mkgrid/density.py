@@ -437,7 +437,22 @@ class Density:
         if self._gradient is None:
             raise AttributeError(f"density {self.name!r} has no exact gradient")
         points = np.asarray(points, dtype=float)
-        return self.scale * np.asarray(self._gradient(points), dtype=float)
+        # the user's gradient is checked as the density is: what it raises, its shape and its finiteness, named
+        try:
+            out = np.asarray(self._gradient(points), dtype=float)
+        except Exception as e:  # the user's callable: its failure is bad input, named
+            raise InputError(f"gradient of density {self.name!r} failed on points shaped {points.shape}: "
+                             f"{type(e).__name__}: {e}") from e
+        if out.shape != points.shape:
+            raise InputError(f"gradient of density {self.name!r} must return an array shaped like its points "
+                             f"{points.shape}, got {out.shape}")
+        if not np.all(np.isfinite(out)):
+            bad = ~np.isfinite(out).all(axis=-1)
+            i = np.unravel_index(np.argmax(bad), bad.shape)
+            loc = ", ".join(f"{n}={float(c):.6g}" for n, c in zip("xyz", points[i]))
+            raise InputError(f"gradient of density {self.name!r} is not finite at {loc} ({int(bad.sum())} bad "
+                             f"point{'s' if bad.sum() > 1 else ''})")
+        return self.scale * out
 
     def evaluate(self, *coords) -> np.ndarray:
         """Values at coordinate arrays ``x, y[, z]`` (broadcast together).
@@ -508,7 +523,13 @@ class Density:
         """Values at points shaped ``(..., d)``."""
         # one read-only view, whose columns are read-only views themselves: :meth:`evaluate`'s three calls per
         # coordinate once (a small grid's solve calls its density some 25 times)
-        view = np.asarray(points, dtype=float).view()
+        try:
+            view = np.asarray(points, dtype=float).view()
+        except (TypeError, ValueError):
+            raise InputError(f"density {self.name!r}: points must be an array of numbers shaped (..., {self.dim}), "
+                             f"got {_short(points)}") from None
+        if view.ndim == 0 or view.shape[-1] != self.dim:
+            raise InputError(f"density {self.name!r}: points must be shaped (..., {self.dim}), got {view.shape}")
         view.setflags(write=False)
         return self._evaluate_views([view[..., k] for k in range(self.dim)])
 

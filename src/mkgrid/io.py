@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import InputError
+
 __all__ = ["save_npz", "load_npz", "save_report", "json_safe", "save_vtk", "vtk_order", "write_outputs",
            "remove_outputs", "atomic_path", "new_run_id", "DATA_FILES", "PICTURES", "REPORT", "OUTPUT_FILES",
            "TEMP_SUFFIX"]
@@ -64,10 +66,21 @@ def atomic_path(path):
         an interrupt) it is removed and ``path`` is left as it was.
     """
     path = Path(path)
+    # named before any work, as save_mesh names them (else: FileNotFoundError on the temporary name)
+    if path.is_dir():
+        raise InputError(f"cannot write {str(path)!r}: it is a folder, not a file")
+    if not path.parent.is_dir():
+        raise InputError(f"cannot write {str(path)!r}: the folder {str(path.parent)!r} does not exist")
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:12]}{TEMP_SUFFIX}")
     try:
         yield tmp
         os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        if e.filename is not None and Path(e.filename) == tmp and e.errno is not None:
+            # the user's file named, not the temporary one (a full disk, no permission)
+            raise type(e)(e.errno, e.strerror, str(path)) from e
+        raise
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

@@ -24,7 +24,10 @@ Choices (also in the README)
   :meth:`MoveResult.save` raises :class:`~mkgrid.errors.RefusedOutputError`
   (the CLI exits with status 3 and writes nothing) unless ``allow_inverted``.
 * **2-D meshes** may carry a third, constant coordinate (meshio pads with
-  z = 0); it is kept.  A mesh with both 2-D and 3-D elements is refused.
+  z = 0); it is kept.  Cells of a lower dimension than the mesh's elements
+  (the boundary faces of a 3-D mesh, lines and vertices of a 2-D one: Gmsh's
+  physical groups, mkgrid's own boundary tags) are moved with their points and
+  kept; the quality and inversion checks measure the elements.
 """
 
 from __future__ import annotations
@@ -111,10 +114,9 @@ def _dimension(mesh) -> int:
     if not dims:
         kinds = sorted({b.type for b in mesh.cells}) or ["none"]
         raise InputError(f"mesh has no triangle, quad, tetra or hexahedron cells to move (cells: {', '.join(kinds)})")
-    if len(dims) > 1:
-        raise InputError("mesh mixes 2-D (triangle, quad) and 3-D (tetra, hexahedron) elements: move one dimension "
-                         "at a time")
-    return dims.pop()
+    # a 3-D mesh's triangles and quads are its boundary faces (Gmsh's physical surfaces, mkgrid's own boundary
+    # tags): moved with the points and kept, as lines and vertices are in 2-D; the elements are the 3-D cells
+    return max(dims)
 
 
 def default_cells(points: np.ndarray, box) -> int:

@@ -119,8 +119,11 @@ class GridResult:
 
         outside = self.diagnostics.outside_vertices
         if outside or not np.all(np.isfinite(self.vertices)):
-            raise ValueError(f"this result ({self.status}) has {outside} vertices outside the box or not finite: its "
-                             f"grid defines no map of the box (a larger n or a smoother density may help)")
+            from ..errors import RefusedOutputError
+
+            raise RefusedOutputError(f"this result ({self.status}) has {outside} vertices outside the box or not "
+                                     f"finite: its grid defines no map of the box (a larger n or a smoother density "
+                                     f"may help)")
         return GridMap(self.grid, self.vertices)
 
     def map(self, points) -> np.ndarray:
