@@ -98,3 +98,41 @@ def test_compiled_cubic_refinement_equals_the_numpy_reference():
     cubic = lambda t: 2 * t**3 - t**2 + 0.5 * t - 3  # noqa: E731
     w = cubic(x)[:, None] * np.ones((1, 5))
     np.testing.assert_allclose(_refine_one_sided(w, 1)[:, 2], cubic(fine), rtol=0, atol=1e-14)
+
+
+def test_under_resolved_measures_each_coordinate_against_its_own_cell_width():
+    """A layer across x on 64 x 4 cells: an error of half an x-cell is a 30th of the widest cell (the y-cell), and
+    passed as resolved before 2026-12-14; the per-axis estimate sees it on every aspect ratio.  The x-map does not
+    depend on the cells in y, so all the estimates agree."""
+    import warnings
+
+    import mkgrid
+    from mkgrid.errors import UnderResolvedWarning
+
+    e = "1+100*exp(-((x-0.5)**2)/0.001)"
+    results = {}
+    for n in [(64, 64), (64, 8), (64, 4)]:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            results[n] = r = mkgrid.solve(e, n=n)
+        assert r.converged and r.under_resolved, n
+        x_err, y_err = r.estimate.axis_errors
+        assert x_err == r.estimate.error and y_err < 1e-5 * x_err
+        assert r.estimate.in_cells(r.grid.spacing) == pytest.approx(x_err * 64)
+        assert any(issubclass(w.category, UnderResolvedWarning) and f"{x_err * 64:.2g} of a cell" in str(w.message)
+                   for w in caught)
+    assert results[(64, 8)].estimate.error == pytest.approx(results[(64, 64)].estimate.error, rel=1e-3)
+
+
+def test_a_grid_with_an_axis_of_two_cells_has_no_estimate_and_says_so():
+    import warnings
+
+    import mkgrid
+    from mkgrid.errors import UnderResolvedWarning
+
+    with pytest.warns(UnderResolvedWarning, match=r"^an axis of 2 cells cannot be halved for the error estimate"):
+        r = mkgrid.solve("1+x", n=(16, 2))
+    assert r.converged and r.estimate is None and r.under_resolved
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UnderResolvedWarning)
+        assert not mkgrid.solve("1+x", n=(16, 4)).under_resolved

@@ -353,7 +353,7 @@ def _print_summary(result, label: str, files: list) -> None:
           f"wall time: {result.timings['wall_time']:.3g} s")
     if result.estimated_error is not None:
         print(f"  estimated vertex error: {result.estimated_error:.2e} "
-              f"({result.estimated_error / grid.cell_size:.2g} of a cell)   smallest corner Jacobian: "
+              f"({result.estimate.in_cells(grid.spacing):.2g} of a cell)   smallest corner Jacobian: "
               f"{d.min_corner_jacobian:.3g}   tangled cells: {d.tangled_cells}")
     if result.quality is not None:
         q = result.quality

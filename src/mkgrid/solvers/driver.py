@@ -208,11 +208,13 @@ def _with_iteration_error(estimate, grid: Grid, density: Density, opts, out, tim
     except ArithmeticError as exc:  # a linear solver failure, a non-finite iterate: the estimate is then not known
         log.info("the iteration error of tol=%g could not be estimated (%s)", opts.tol, exc)
         return None
-    moved = float(np.max(np.abs(gradient(dv.reshape(grid.shape), grid.spacing)))) if np.all(np.isfinite(dv)) \
-        else float("inf")
-    if not np.isfinite(moved):
+    if not np.all(np.isfinite(dv)):
         return None
-    return replace(estimate, error=estimate.error + moved)
+    moved = np.abs(gradient(dv.reshape(grid.shape), grid.spacing)).reshape(-1, grid.dim).max(axis=0)
+    if not np.all(np.isfinite(moved)):
+        return None
+    axes = tuple(float(e + m) for e, m in zip(estimate.axis_errors, moved)) if estimate.axis_errors else ()
+    return replace(estimate, error=estimate.error + float(moved.max()), axis_errors=axes)
 
 
 def _usable(out, st, diagnostics) -> tuple[Status, str]:
@@ -483,23 +485,28 @@ def _result(grid: Grid, method: str, opts, unit: Density, out, solver, coarse_hi
         quality=quality, cell_mass_error=mass_error,
     )
     if result.under_resolved:
-        by_estimate = estimate is not None and estimate.error > UNDER_RESOLVED * grid.cell_size
+        cells = None if estimate is None else estimate.in_cells(grid.spacing)
+        by_estimate = cells is not None and cells > UNDER_RESOLVED
         if mass_error is not None and abs(mass_error) > MASS_UNRESOLVED:
             what = (f"the cells' Gauss quadrature of the density is off by {abs(mass_error):.2g} of its mass (features "
                     f"narrower than the cells)")
             if by_estimate:
                 what += (f", and the estimated vertex error {estimate.error:.2g} is "
-                         f"{estimate.error / grid.cell_size:.2g} of a cell")
+                         f"{cells:.2g} of a cell")
             elif estimate is not None:
                 what += (f"; the estimated vertex error, {estimate.error:.2g}, cannot see them (the grid of half the "
                          f"cells misses them too)")
         elif estimate is not None:
-            what = f"the estimated vertex error {estimate.error:.2g} is {estimate.error / grid.cell_size:.2g} of a cell"
+            what = f"the estimated vertex error {estimate.error:.2g} is {cells:.2g} of a cell"
+        elif min(grid.cells) < 3:
+            what = (f"an axis of {min(grid.cells)} cells cannot be halved for the error estimate, so the grid's "
+                    f"error is not known (flagged under-resolved)")
         else:
             what = (f"no grid of about half the cells {tuple(c // 2 for c in grid.cells)} could be solved for an "
                     f"error estimate")
-        warnings.warn(f"the grid does not resolve the density: {what}; use a larger n or smooth the density",
-                      UnderResolvedWarning, stacklevel=stacklevel)
+        lead = "the grid does not resolve the density: " if estimate is not None or min(grid.cells) >= 3 else ""
+        warnings.warn(f"{lead}{what}; use a larger n or smooth the density", UnderResolvedWarning,
+                      stacklevel=stacklevel)
     if quality is not None and not diagnostics.tangled_cells:  # a tangled grid has its own status
         from ..quality import warn_if_poor
 

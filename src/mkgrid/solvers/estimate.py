@@ -42,19 +42,33 @@ __all__ = ["ErrorEstimate", "estimate_error"]
 
 @dataclass(frozen=True)
 class ErrorEstimate:
-    """Estimated maximum vertex error (physical units) and the cells per axis of the coarse grid it came from."""
+    """Estimated maximum vertex error (physical units) and the cells per axis of the coarse grid it came from.
+
+    ``axis_errors`` holds the estimate of each coordinate's error (``error`` is their largest): on cells of
+    unequal widths the error is a fraction of the cell along its own axis (:meth:`in_cells`).
+    """
 
     error: float
     coarse_cells: tuple
+    axis_errors: tuple = ()
 
     @property
     def coarse_n(self) -> int:
         """Cells along the coarse grid's most coarsely resolved axis."""
         return min(self.coarse_cells)
 
+    def in_cells(self, spacing) -> float:
+        """The largest estimated error of a coordinate as a fraction of the cell width along its axis (without
+        per-axis errors: ``error`` over the widest cell).  Why per axis: on 64 x 4 cells a layer across x with an
+        error of half an x-cell was a 30th of the widest cell, and passed as resolved."""
+        h = np.asarray(spacing, dtype=float)
+        if len(self.axis_errors) == h.size:
+            return float(np.max(np.asarray(self.axis_errors) / h))
+        return self.error / float(np.max(h))
+
     def as_dict(self) -> dict:
         return {"estimated_error": self.error, "estimate_coarse_n": self.coarse_n,
-                "estimate_coarse_cells": list(self.coarse_cells)}
+                "estimate_coarse_cells": list(self.coarse_cells), "estimate_axis_errors": list(self.axis_errors)}
 
 
 def _grid(shape_or_grid, d: int) -> Grid:
@@ -153,5 +167,5 @@ def estimate_error(fine: np.ndarray, coarse: np.ndarray, fine_grid: Grid | None 
     d = fine.shape[-1]
     fg = _grid(fine.shape if fine_grid is None else fine_grid, d)
     cg = _grid(coarse.shape if coarse_grid is None else coarse_grid, d)
-    diff = np.abs(fine - interpolate_map(coarse, fg, cg)).max()
-    return ErrorEstimate(float(diff) / 3.0, cg.cells)
+    per_axis = np.abs(fine - interpolate_map(coarse, fg, cg)).reshape(-1, d).max(axis=0) / 3.0
+    return ErrorEstimate(float(per_axis.max()), cg.cells, tuple(float(e) for e in per_axis))

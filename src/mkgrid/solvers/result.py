@@ -184,10 +184,13 @@ class GridResult:
 
     @property
     def under_resolved(self) -> bool:
-        """Whether the estimated vertex error exceeds :data:`UNDER_RESOLVED` times the cell size (the widest ``h``).
+        """Whether the estimated vertex error exceeds :data:`UNDER_RESOLVED` of a cell: each coordinate's against
+        the cell width along its axis (:meth:`~mkgrid.solvers.estimate.ErrorEstimate.in_cells`).
 
-        Also true for a solved system (every axis ``>= 4`` cells) without an estimate: no grid of about half
-        the cells could be solved for it, so the density is not resolved there; and where the moved cells'
+        Also true for a solved system without an estimate: no grid of about half the cells could be solved for
+        it, so the density is not resolved there, or the grid has an axis of 2 cells, which cannot be halved (a
+        result called converged is one whose error is known to be small: where it is not known, it is not
+        claimed); and where the moved cells'
         Gauss quadrature of the density misses or adds more than :data:`MASS_UNRESOLVED` of its mass
         (:attr:`cell_mass_error`): a feature between the quadrature points, which the grid of half the cells
         behind the estimate does not see either (measured: a peak of 3 % of the mass, a seventh of a cell wide,
@@ -196,8 +199,8 @@ class GridResult:
         if self.cell_mass_error is not None and abs(self.cell_mass_error) > MASS_UNRESOLVED:
             return True
         if self.estimate is None:
-            return self.n >= 4 and Status(self.status) in (Status.CONVERGED, Status.TANGLED, Status.LEFT_BOX)
-        return self.estimate.error > UNDER_RESOLVED * self.grid.cell_size
+            return Status(self.status) in (Status.CONVERGED, Status.TANGLED, Status.LEFT_BOX)
+        return self.estimate.in_cells(self.grid.spacing) > UNDER_RESOLVED
 
     @property
     def exit_code(self) -> int:
