@@ -1,6 +1,7 @@
 """Physical boxes and unequal cells: geometry, stencils, controls, multigrid and exact maps on boxes."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -47,9 +48,12 @@ def test_cells_per_axis_and_spacing():
     ({"n": 8, "box": ((0, 1),)}, "box must have 2 or 3 (low, high) pairs, got 1"),
     ({"n": 8, "box": "abc"}, "box must be a sequence of (low, high) pairs"),
     ({"n": 8, "dim": 3, "box": ((0, 1), (0, 1))}, "box has 2 axes but dim=3"),
+    ({"n": 8, "box": ((0, 1e-300), (0, 1))}, "box ((0.0, 1e-300), (0.0, 1.0)) has sides in the ratio 1e+300 : 1, so "
+                                             "n=8 square cells along its shortest side make 8e+300 along axis 1; "
+                                             "give one count per axis, e.g. n=(8, 8)"),
 ])
 def test_bad_grids_are_named(kwargs, message):
-    with pytest.raises(InputError, match=message.replace("(", r"\(").replace(")", r"\)").replace(".", r"\.")):
+    with pytest.raises(InputError, match=re.escape(message)):
         Grid(**kwargs)
 
 
@@ -339,3 +343,17 @@ def test_a_scaled_box_gives_the_scaled_grid_with_multigrid(dim, n, L):
     assert len(box.history) == len(unit.history)
     assert np.abs(box.vertices / L - unit.vertices).max() < 1e-7
     assert box.estimate.error / L == pytest.approx(unit.estimate.error, rel=1e-4)
+
+
+@pytest.mark.parametrize("L", [1000.0, 1e-3])
+def test_algorithm_1_on_a_scaled_box_gives_the_scaled_grid(L):
+    """The thesis's lambda and step tolerance are the unit box's, scaled with the box: the same iterations and the
+    vertices times L (before 2026-12-14, absolute: a box 1000 wide stopped after 1 iteration at the identity,
+    reported converged)."""
+    def rho(x, y):
+        return 1 + 5 * np.exp(-((x - 0.3) ** 2 + (y - 0.6) ** 2) / 0.05)
+
+    unit = mkgrid.solve(rho, n=8, method="thesis")
+    box = mkgrid.solve(lambda x, y: rho(x / L, y / L), n=8, box=((0.0, L), (0.0, L)), method="thesis")
+    assert unit.converged and box.converged and box.iterations == unit.iterations > 10
+    assert np.abs(box.vertices / L - unit.vertices).max() < 1e-9

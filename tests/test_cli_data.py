@@ -89,10 +89,13 @@ def test_monitor_of_a_file_with_alpha(tmp_path, capsys):
     (["--density-file", "missing.npy"], "missing.npy"),
     (["--density-file", "notes.txt"], "notes.txt"),
     (["--monitor", "gradient", "--of", "x", "--alpha", "-1"], "alpha"),
+    (["--monitor", "gradient", "--of", "nope.npy"], "--of 'nope.npy' does not exist: give an existing .npy/"),
+    (["--monitor", "gradient", "--of", "folder.png"], "--of 'folder.png' is a folder"),
 ])
 def test_data_input_errors(tmp_path, capsys, monkeypatch, args, message):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "notes.txt").write_text("hello")
+    (tmp_path / "folder.png").mkdir()
     code, _, err, report, out = _solve(capsys, tmp_path, *args, "--n", "8")
     assert code == 1 and message in err and err.count("\n") == 1, err
     assert report is None and not out.exists()

@@ -309,3 +309,29 @@ def test_density_called_on_points_of_the_wrong_dimension_is_named(points, messag
     """Before: a third coordinate was silently ignored, a missing one an IndexError."""
     with pytest.raises(InputError, match=message):
         Density(lambda x, y: 1 + x * y, 2)(points)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"known_mass": 0}, "density known_mass must be a finite number > 0, got 0"),
+    ({"known_mass": float("inf")}, "density known_mass must be a finite number > 0, got inf"),
+    ({"known_mass": -1}, "density known_mass must be a finite number > 0, got -1"),
+    ({"scale": "x"}, "density scale must be a finite number > 0, got 'x'"),
+    ({"mass_rtol": -1}, "density mass_rtol must be a finite number > 0, got -1"),
+    ({"breakpoints": [0.5]}, "density breakpoints must be one sequence of numbers per axis (2), got [0.5]"),
+    ({"breakpoints": [[0.5], [0.2], [0.1]]}, "density breakpoints must be 2 sequences (one per axis) of finite"),
+    ({"breakpoints": [[float("nan")], []]}, "density breakpoints must be 2 sequences"),
+    ({"thread_safe": "no"}, "density thread_safe must be True or False, got 'no'"),
+    ({"name": 5}, "density name must be a string, got 5"),
+])
+def test_density_arguments_are_checked(kwargs, message):
+    """Before: ZeroDivisionError for known_mass=0 or inf, a positive function blamed for known_mass=-1,
+    thread_safe='no' taken as True, breakpoints raising TypeError or accepted for the wrong number of axes."""
+    import re
+
+    with pytest.raises(InputError, match=re.escape(message)):
+        Density(lambda x, y: 1 + x * y, 2, **kwargs)
+
+
+def test_sampled_density_name_must_be_a_string():
+    with pytest.raises(InputError, match="name must be a string, got 5"):
+        Density.from_array(np.ones((5, 5)), name=5)

@@ -128,3 +128,15 @@ def test_save_figures_3d(result3, tmp_path):
     paths = plot.save_figures(result3, tmp_path, dpi=40, slices=[(2, 0.5), (0, 0.25)])
     assert [p.name for p in paths] == ["density.png", "slices.png", "history.png"]
     assert all(_is_png(p) for p in paths)
+
+
+def test_default_slice_of_a_3d_box_lies_in_the_box():
+    """On the box [0,2] x [0,1] x [1,2.5] the default plane is z' = 1.75, the box's middle: the density panel and
+    the grid panel show the same plane (before: z' = 0.5, outside the box, the formula extrapolated)."""
+    r = mkgrid.solve("1 + x*y*z", n=4, dim=3, box=((0, 2), (0, 1), (1, 2.5)))
+    left, right = plot.plot_slice(r)
+    assert left.get_title() == "ρ' on z' = 1.75"
+    mean = float(r.vertices[:, :, plot.slice_index(r.vertices, 2, 1.75), 2].mean())
+    assert f"z' ≈ {mean:.3g}" in right.get_title() and 1.0 <= mean <= 2.5
+    assert plot.plot_density(r.density).get_title() == "ρ' on z' = 1.75"
+    plt.close("all")

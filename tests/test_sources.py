@@ -427,6 +427,9 @@ def test_image_errors_name_the_file_and_the_pixel_as_it_is_read(tmp_path):
     write(tmp_path / "white.png", np.full((4, 5), 255, dtype=np.uint8))
     with pytest.raises(InputError, match=r"white.png.*20 pixels of grey level 0 after invert.*row 0, column 0"):
         from_image(tmp_path / "white.png", floor=None, invert=True)
+    for flag in ("no", 1):  # "no" is truthy: it would have inverted the image
+        with pytest.raises(InputError, match=f"invert must be True or False, got {flag!r}"):
+            from_image(tmp_path / "white.png", invert=flag)
     with pytest.raises(InputError, match=r"^image file .*dark.png.*: smooth = 100 sample cells is wider"):
         from_image(tmp_path / "dark.png", smooth=100)
 

@@ -209,11 +209,16 @@ def _logging_to_stderr(verbose: bool):
 
 def _field_of(text: str, args):
     """``--of``: a samples file where the text names an existing file, else an expression."""
-    from .sources import load_array_file
+    from .sources import ARRAY_SUFFIXES, IMAGE_SUFFIXES, load_array_file
 
     path = Path(text)
     if path.suffix and path.is_file():
         return load_array_file(path, key=args.key)
+    if path.suffix.lower() in ARRAY_SUFFIXES + IMAGE_SUFFIXES:
+        # a data file's name that names no file: a typo, not an expression (else: "attribute 'nope.npy'")
+        what = "is a folder" if path.is_dir() else "does not exist"
+        raise InputError(f"--of {text!r} {what}: give an existing {'/'.join(ARRAY_SUFFIXES + IMAGE_SUFFIXES)} file "
+                         f"or an expression of x, y (z)")
     return text
 
 

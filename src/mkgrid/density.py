@@ -30,6 +30,8 @@ binds it to the box of a solve.  A density may carry its exact ``gradient``
 from __future__ import annotations
 
 import logging
+import math
+import numbers
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -328,6 +330,27 @@ def gauss_legendre_mass(fn, dim, *, breakpoints=None, rtol=1e-8, order=10, start
         evaluations += int(cost[within].sum())
         rounds += 1
 
+def _positive_number(value) -> bool:
+    """Whether ``value`` is a real number (not a bool), finite and > 0."""
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_)) and \
+        math.isfinite(float(value)) and float(value) > 0
+
+
+def _breakpoints(breakpoints, dim: int) -> tuple:
+    """Per axis a tuple of finite coordinates where the density is not smooth (``None``: none), checked."""
+    if breakpoints is None:
+        return ((),) * dim
+    try:
+        axes = [tuple(float(b) for b in axis) for axis in breakpoints]
+    except (TypeError, ValueError):
+        raise InputError(f"density breakpoints must be one sequence of numbers per axis ({dim}), got "
+                         f"{_short(breakpoints)}") from None
+    if len(axes) != dim or not all(math.isfinite(b) for axis in axes for b in axis):
+        raise InputError(f"density breakpoints must be {dim} sequences (one per axis) of finite numbers, got "
+                         f"{_short(breakpoints)}")
+    return tuple(axes)
+
+
 class Density:
     r"""A positive density :math:`\rho'(x')` on a box.
 
@@ -377,12 +400,19 @@ class Density:
         if not callable(function):
             raise InputError(f"density must be callable, an expression string or an example number, got {function!r}")
         dim = as_dim(dim)
+        if name is not None and not isinstance(name, str):
+            raise InputError(f"density name must be a string, got {name!r}")
+        for label, value in (("scale", scale), ("mass_rtol", mass_rtol), ("known_mass", known_mass)):
+            if value is not None and not _positive_number(value):
+                raise InputError(f"density {label} must be a finite number > 0, got {value!r}")
+        if not isinstance(thread_safe, (bool, np.bool_)):
+            raise InputError(f"density thread_safe must be True or False, got {thread_safe!r}")
         self.function = function
         self.dim = dim
         self.name = name or getattr(function, "__name__", "density")
-        self.breakpoints = tuple(tuple(b) for b in (breakpoints or [()] * dim))
+        self.breakpoints = _breakpoints(breakpoints, dim)
         self.scale = float(scale)
-        self.mass_rtol = mass_rtol
+        self.mass_rtol = float(mass_rtol)
         self.box = None if box is None else as_box(box, dim, name="density box")
         if gradient is not None and not callable(gradient):
             raise InputError(f"gradient must be callable, got {gradient!r}")

@@ -39,6 +39,11 @@ __all__ = ["Grid", "as_box", "as_dim", "axis_scales", "check_vertices", "reflect
 UNIT = (0.0, 1.0)
 
 
+#: a single n on a box gives square cells along the shortest side: where the box's aspect ratio makes more than this
+#: many along an axis, the box is named (n itself too large is the memory check's, mkgrid.resources)
+MAX_CELLS_PER_AXIS = 10**7
+
+
 def as_dim(dim) -> int:
     """``dim`` checked to be the integer 2 or 3 (a NumPy integer too; not 2.0 or True), as a Python int."""
     if isinstance(dim, bool) or not isinstance(dim, (int, np.integer)) or dim not in (2, 3):
@@ -117,6 +122,13 @@ class Grid:
                 raise InputError(f"n must be at least 2 cells per side, got n={n}")
             lengths = [hi - lo for lo, hi in box]
             shortest = min(lengths)
+            ratio = max(lengths) / shortest
+            if int(n) <= MAX_CELLS_PER_AXIS < int(n) * ratio:  # the box's shape, not n, makes the count
+                # named as the box's shape, not as the memory of a 300-digit cell count
+                k = int(np.argmax(lengths))
+                raise InputError(f"box {box} has sides in the ratio {ratio:.3g} : 1, so n={int(n)} square cells "
+                                 f"along its shortest side make {int(n) * ratio:.3g} along axis {k}; give one "
+                                 f"count per axis, e.g. n={tuple(int(n) for _ in box)}")
             n_seq = [max(int(n), int(round(int(n) * L / shortest))) for L in lengths]
         for k, c in enumerate(n_seq):
             if c < 2:

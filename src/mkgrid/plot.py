@@ -67,6 +67,14 @@ def _box(dens):
     return dens.domain
 
 
+def _middle(box, axis, value):
+    """``value``, or where it is ``None`` the middle of ``box`` along ``axis`` (3-D; unused in 2-D)."""
+    if value is not None or len(box) < 3:
+        return value
+    lo, hi = box[axis]
+    return 0.5 * (lo + hi)
+
+
 def _plane_points(dim, resolution, axis, value, box=None):
     box = box or ((0.0, 1.0),) * dim
     others = (0, 1) if dim == 2 else tuple(k for k in range(3) if k != axis)
@@ -82,7 +90,7 @@ def _plane_points(dim, resolution, axis, value, box=None):
     return pts, others
 
 
-def plot_density(density, dim=2, ax=None, resolution=200, *, z=0.5, axis=2, cmap="viridis", colorbar=True):
+def plot_density(density, dim=2, ax=None, resolution=200, *, z=None, axis=2, cmap="viridis", colorbar=True):
     r"""Image of :math:`\rho'` on its box (as the left of Fig 4.3, on the unit square).
 
     Parameters
@@ -97,8 +105,8 @@ def plot_density(density, dim=2, ax=None, resolution=200, *, z=0.5, axis=2, cmap
         Where to draw; a new figure if omitted.
     resolution : int
         Samples per side (at cell centres of a ``resolution``-square raster).
-    z : float
-        3-D only: the plane :math:`x'_{axis} = z` to show.
+    z : float, optional
+        3-D only: the plane :math:`x'_{axis} = z` to show; default the middle of the box along ``axis``.
     axis : int
         3-D only: the axis normal to the plane (2 for :math:`z'`).
     cmap : str
@@ -113,6 +121,7 @@ def plot_density(density, dim=2, ax=None, resolution=200, *, z=0.5, axis=2, cmap
     dens = _as_density(density, dim)
     ax = _new_axes(ax)
     box = _box(dens)
+    z = _middle(box, axis, z)
     pts, (p, q) = _plane_points(dens.dim, resolution, axis, z, box)
     vals = dens(pts)
     extent = (*box[p], *box[q])
@@ -126,7 +135,7 @@ def plot_density(density, dim=2, ax=None, resolution=200, *, z=0.5, axis=2, cmap
     return ax
 
 
-def plot_density_surface(density, ax=None, resolution=60, *, dim=2, z=0.5, axis=2, cmap="viridis"):
+def plot_density_surface(density, ax=None, resolution=60, *, dim=2, z=None, axis=2, cmap="viridis"):
     r"""Mesh plot of :math:`\rho'` over its box (as the right of Fig 4.3).
 
     Parameters
@@ -140,7 +149,7 @@ def plot_density_surface(density, ax=None, resolution=60, *, dim=2, z=0.5, axis=
     dim : int
         2 or 3, for example numbers and expressions.
     z, axis : float, int
-        3-D densities only: the plane :math:`x'_{axis} = z` shown.
+        3-D densities only: the plane :math:`x'_{axis} = z` shown (default ``z``: the middle of the box).
     cmap : str
         Colour map.
 
@@ -151,6 +160,7 @@ def plot_density_surface(density, ax=None, resolution=60, *, dim=2, z=0.5, axis=
     dens = _as_density(density, dim)
     ax = _new_axes(ax, projection="3d")
     box = _box(dens)
+    z = _middle(box, axis, z)
     _, (p, q) = _plane_points(dens.dim, 2, axis, z, box)
     P, Q = np.meshgrid(np.linspace(*box[p], resolution), np.linspace(*box[q], resolution), indexing="xy")
     pts = np.zeros(P.shape + (dens.dim,))
@@ -358,7 +368,7 @@ def slice_index(vertices, axis=2, value=0.5) -> int:
     return int(np.argmin(np.abs(means - value)))
 
 
-def plot_slice(result, axis=2, value=0.5, axes=None, *, resolution=200):
+def plot_slice(result, axis=2, value=None, axes=None, *, resolution=200):
     r"""A 3-D grid on a plane: the density there and the grid "slice" (as Figs 4.16-4.23).
 
     Left panel: :math:`\rho'` on the plane :math:`x'_{axis} = value`.  Right
@@ -376,8 +386,9 @@ def plot_slice(result, axis=2, value=0.5, axes=None, *, resolution=200):
         A 3-D result.
     axis : int
         Axis normal to the plane (2: :math:`z'`).
-    value : float
-        The plane's coordinate.
+    value : float, optional
+        The plane's coordinate; default the middle of the box along ``axis`` (before 2026-12-14: 0.5, outside a
+        box such as ``[1, 2.5]``).
     axes : sequence of two matplotlib.axes.Axes, optional
         Where to draw; a new figure with two panels if omitted.
     resolution : int
@@ -391,6 +402,7 @@ def plot_slice(result, axis=2, value=0.5, axes=None, *, resolution=200):
     if result.dim != 3:
         raise ValueError(f"plot_slice needs a 3-D result, got dim={result.dim}")
     axes = _new_panels(axes, 2)
+    value = _middle(result.grid.box, axis, value)
     plot_density(result.density, ax=axes[0], resolution=resolution, z=value, axis=axis)
     k = slice_index(result.vertices, axis, value)
     surface = np.take(result.vertices, k, axis=axis)

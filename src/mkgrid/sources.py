@@ -633,6 +633,8 @@ def from_array(values, *, box=None, floor=None, smooth: float = 0.0, name: str |
         log.debug("from_array: %d of %d B-spline coefficients raised to the floor %.6g (by at most %.3g)",
                   raised, spline.coefficients.size, floor, most)
     mass = spline.integral()
+    if name is not None and not isinstance(name, str):
+        raise InputError(f"name must be a string, got {name!r}")
     label = name or f"samples {'x'.join(str(m) for m in arr.shape)}"
 
     def function(*coords):
@@ -738,6 +740,8 @@ def from_image(path, *, invert: bool = False, floor=IMAGE_FLOOR, smooth=None, bo
         image as it looks, its top-left pixel at :math:`(x_{\min}, y_{\max})`,
         pixel centres at the lattice vertices.
     """
+    if not isinstance(invert, (bool, np.bool_)):
+        raise InputError(f"invert must be True or False, got {invert!r}")
     path = Path(path)
     grey = _read_image(path)
     if invert:

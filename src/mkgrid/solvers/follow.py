@@ -129,13 +129,14 @@ def follow(densities: Iterable, *, n=80, dim: int | None = None, box=None, metho
         what = "one expression string" if isinstance(densities, (str, bytes)) else _short(densities)
         raise InputError(f"densities must be an iterable of densities, one per frame, got {what}; for one "
                          f"density use solve, or pass a list")
-    if not isinstance(extrapolate, bool):
+    if not isinstance(extrapolate, (bool, np.bool_)):
         raise InputError(f"extrapolate must be True or False, got {extrapolate!r}")
     # the arguments checked now, not at the first frame (a generator runs nothing before it is iterated): the
     # dimension the first frame may still decide only changes the memory check, which runs with the first frame
     Grid(n, _dimension(None, n, box) if dim is None else dim, box)
     make_options(method, options)
-    return _frames(iter(densities), n=n, dim=dim, box=box, method=method, extrapolate=extrapolate, options=options)
+    return _frames(iter(densities), n=n, dim=dim, box=box, method=method, extrapolate=bool(extrapolate),
+                   options=options)
 
 
 def _frames(frames: Iterator, *, n, dim, box, method: str, extrapolate: bool, options: dict) -> Iterator[GridResult]:

@@ -145,6 +145,10 @@ def thesis_algorithm(problem: Problem, opts: ThesisOptions, v0: np.ndarray, solv
         reading = opts.reading()
     tol, margin = reading.tol, reading.margin()
     grid = problem.grid
+    # the thesis's lambda and step tolerance are the unit box's: on a box of longest side L the problem is the unit
+    # box's with the potential scaled by L^2 (K by 1/L^2), so lambda acts as lambda / L^2 and the step is measured
+    # over L^2 (before 2026-12-14, absolute: a box 1000 wide stopped at the identity after 1 iteration, converged)
+    scale = float(np.max(np.asarray(grid.spacing) * np.asarray(grid.cells))) ** 2
     st = problem.evaluate(v0)
     lam = float(opts.lam)
     history: list[IterationRecord] = []
@@ -167,7 +171,7 @@ def thesis_algorithm(problem: Problem, opts: ThesisOptions, v0: np.ndarray, solv
         K = problem.matrix(st)
         while True:
             try:
-                dv = _regularised_step(problem, solver, K, R, lam)  # step 6
+                dv = _regularised_step(problem, solver, K, R, lam / scale)  # step 6
             except LinearSolverError as e:
                 return _done(st, Status.LINEAR_SOLVER_FAILED, f"iteration {m}: {e} (lambda = {lam:.0e})",
                              m, fevals, history)
@@ -177,7 +181,7 @@ def thesis_algorithm(problem: Problem, opts: ThesisOptions, v0: np.ndarray, solv
             if not np.all(np.isfinite(dv)):
                 return _done(st, Status.LINEAR_SOLVER_FAILED, f"non-finite step at iteration {m} "
                              f"(lambda = {lam:.0e})", m, fevals, history)
-            step = reading.step(dv)
+            step = reading.step(dv / scale)
             if dR <= tol or step <= tol:  # step 7, returning U(m) (step 11)
                 rule = (f"||R(m) - R(m-1)|| = {dR:.2e}" if dR <= tol else f"||U(m+1) - U(m)|| = {step:.2e}")
                 return _done(st, Status.CONVERGED, f"{rule} <= tol = {tol:.1e} after {m} iterations "
