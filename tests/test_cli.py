@@ -567,3 +567,10 @@ def test_the_library_is_silent_without_logging_configured():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr == "" and proc.stdout == ""
+
+
+def test_an_empty_out_is_a_usage_error(capsys, tmp_path, monkeypatch):
+    """--out "" would write every output into the current folder unasked."""
+    monkeypatch.chdir(tmp_path)
+    code, out, err = _run(capsys, "solve", "--out", "", "--n", "8")
+    assert code == 2 and "--out must name a folder, got an empty string" in err and list(tmp_path.iterdir()) == []

@@ -335,3 +335,27 @@ def test_density_arguments_are_checked(kwargs, message):
 def test_sampled_density_name_must_be_a_string():
     with pytest.raises(InputError, match="name must be a string, got 5"):
         Density.from_array(np.ones((5, 5)), name=5)
+
+
+@pytest.mark.parametrize("function, message", [
+    (lambda x, y: np.full(np.broadcast(x, y).shape, "1"), r"returned text, not numbers \(dtype <U1\)"),
+    (lambda x, y: np.ma.masked_less(1 + x + 0 * y, 1.2), r"returned a masked array; fill the masked values"),
+])
+def test_a_density_returning_text_or_a_masked_array_is_named(function, message):
+    """Before: the text "1" was read as the number 1, and the mask was dropped."""
+    with pytest.raises(InputError, match=message):
+        mkgrid.solve(function, n=8)
+
+
+def test_complex_potentials_and_map_points_are_refused():
+    """NumPy drops the imaginary part with only a ComplexWarning (complex density values were refused already)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = mkgrid.solve("1+x", n=8)
+    with pytest.raises(InputError, match=r"initial_potential must be real, got complex values \(dtype complex128\)"):
+        mkgrid.solve("1+x", n=8, initial_potential=np.zeros((9, 9)) + 0j)
+    for call in (r.map, r.inverse_map):
+        with pytest.raises(InputError, match="points must be real, got complex values"):
+            call([0.5 + 0j, 0.5])

@@ -266,3 +266,10 @@ def test_a_3d_mesh_with_its_boundary_faces_is_moved(tmp_path, cells):
     on = np.isclose(P, 0.0, atol=1e-12) | np.isclose(P, 1.0, atol=1e-12)
     assert np.all(Q[on] == P[on]) and np.abs(Q - P).max() > 1e-3
     assert cli(["move", str(src), "--density", "1 + 3*x*y*z", "--n", "8", "--out", str(tmp_path / "m.vtu")]) == 0
+
+
+def test_cli_move_of_a_folder_says_so(tmp_path, capsys):
+    (tmp_path / "dir.vtu").mkdir()
+    code = main(["move", str(tmp_path / "dir.vtu"), "--density", "1", "--out", str(tmp_path / "o.vtu")])
+    err = capsys.readouterr().err
+    assert code == 1 and "dir.vtu': a folder, not a mesh file" in err and err.count("\n") == 1

@@ -72,6 +72,13 @@ def _cells_arg(text: str):
     return tuple(values)
 
 
+def _folder_arg(text: str) -> Path:
+    """``--out``: a folder's name (an empty one would write into the current folder unasked)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("--out must name a folder, got an empty string")
+    return Path(text)
+
+
 def _box_arg(text: str):
     """``--box X0,X1,Y0,Y1[,Z0,Z1]``."""
     try:
@@ -132,8 +139,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "gradient or curvature")
     s.add_argument("--of", metavar="EXPR|FILE", help="with --monitor: the field f, an expression or a samples file")
     s.add_argument("--alpha", type=float, metavar="A", help="with --monitor: the weight alpha (default automatic)")
-    s.add_argument("--dim", type=int, help="2 or 3 (default: the example's, the box's or the data's dimension, "
-                   "else 2)")
+    s.add_argument("--dim", type=int, help="2 or 3 (default: the example's, the box's, --n's where it gives one "
+                   "count per axis, or the data's dimension, else 2)")
     s.add_argument("--n", type=_cells_arg, default=80, metavar="N|NX,NY[,NZ]",
                    help="cells: N along the box's shortest side (square cells), or one count per axis (default 80)")
     s.add_argument("--box", type=_box_arg, metavar="X0,X1,Y0,Y1[,Z0,Z1]", help="the physical box (default the unit "
@@ -150,7 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "writes; needs pip install 'mkgrid[mpi]')")
     s.add_argument("--stopping", metavar="NAME", help="with --method thesis: tight (default) or thesis (the "
                    "norm and tolerance closest to the thesis's tables; docs/method.md)")
-    s.add_argument("--out", type=Path, default=Path("mkgrid-out"), metavar="DIR",
+    s.add_argument("--out", type=_folder_arg, default=Path("mkgrid-out"), metavar="DIR",
                    help="output folder (default ./mkgrid-out)")
     s.add_argument("--no-plots", action="store_true", help="do not write the PNG pictures")
     s.add_argument("--quiet", action="store_true", help="print nothing on success")

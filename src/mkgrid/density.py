@@ -735,10 +735,14 @@ def _as_density(density, dim: int) -> Density:
 def real_values(values, label: str) -> np.ndarray:
     """A user function's values as floats; complex values are refused, naming ``label`` (NumPy would drop the
     imaginary part with only a ComplexWarning)."""
+    if isinstance(values, np.ma.MaskedArray):  # np.asarray would drop the mask (from_array refuses them too)
+        raise InputError(f"{label} returned a masked array; fill the masked values (values.filled(...)) first")
     out = np.asarray(values)
     if np.iscomplexobj(out):
         raise InputError(f"{label} returned complex values (dtype {out.dtype}); it must be real: pass its real part "
                          f"or modulus")
+    if out.dtype.kind in "USV":  # NumPy would read the text "1" as the number
+        raise InputError(f"{label} returned text, not numbers (dtype {out.dtype})")
     return np.asarray(out, dtype=float)
 
 

@@ -459,6 +459,8 @@ class GridMap:
     def _points(self, points, name: str) -> tuple[np.ndarray, tuple[int, ...]]:
         """Validate points shaped ``(..., d)``; return them flattened to ``(m, d)`` and clipped into the box."""
         d = self.dim
+        if np.iscomplexobj(points):  # NumPy would drop the imaginary part with only a ComplexWarning
+            raise InputError(f"{name} must be real, got complex values")
         try:
             p = np.asarray(points, dtype=float)
         except (TypeError, ValueError):

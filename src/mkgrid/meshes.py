@@ -516,7 +516,7 @@ def read_mesh(path) -> meshio.Mesh:
     path = Path(path)
     fmt = _format(path, None)
     if not path.is_file():
-        raise InputError(f"path {str(path)!r}: no such file")
+        raise InputError(f"path {str(path)!r}: {'a folder, not a mesh file' if path.is_dir() else 'no such file'}")
     try:
         if fmt == "xdmf":
             mesh = _XmlXdmfReader(str(path)).read()

@@ -338,6 +338,9 @@ def _initial_guess(grid: Grid, initial_potential) -> np.ndarray | None:
     """The start :math:`v_0 = u_0 - \tfrac12|x|^2` from a given potential :math:`u_0` (checked), else ``None``."""
     if initial_potential is None:
         return None
+    if np.iscomplexobj(initial_potential):  # NumPy would drop the imaginary part with only a ComplexWarning
+        raise InputError(f"initial_potential must be real, got complex values (dtype "
+                         f"{np.asarray(initial_potential).dtype})")
     try:
         u0 = np.asarray(initial_potential, dtype=float)
     except (TypeError, ValueError) as exc:
