@@ -322,6 +322,7 @@ def test_density_called_on_points_of_the_wrong_dimension_is_named(points, messag
     ({"breakpoints": [[float("nan")], []]}, "density breakpoints must be 2 sequences"),
     ({"thread_safe": "no"}, "density thread_safe must be True or False, got 'no'"),
     ({"name": 5}, "density name must be a string, got 5"),
+    ({"mass_rtol": None}, "density mass_rtol must be a finite number > 0, got None"),
 ])
 def test_density_arguments_are_checked(kwargs, message):
     """Before: ZeroDivisionError for known_mass=0 or inf, a positive function blamed for known_mass=-1,
@@ -359,3 +360,12 @@ def test_complex_potentials_and_map_points_are_refused():
     for call in (r.map, r.inverse_map):
         with pytest.raises(InputError, match="points must be real, got complex values"):
             call([0.5 + 0j, 0.5])
+
+
+def test_legal_density_arguments_of_other_types_are_accepted():
+    """An empty breakpoints sequence means none, a 0-d array is its number (both worked before the checks)."""
+    f = lambda x, y: 1 + x * y  # noqa: E731
+    assert Density(f, 2, breakpoints=[]).breakpoints == ((), ())
+    assert Density(f, 2, breakpoints=()).breakpoints == ((), ())
+    assert Density(f, 2, scale=np.array(2.0)).scale == 2.0
+    assert Density(f, 2, known_mass=np.float32(1.25), mass_rtol=np.float64(1e-6)).mass_rtol == 1e-6

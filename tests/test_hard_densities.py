@@ -169,7 +169,7 @@ def test_a_pure_gaussian_converges_where_its_iterate_diverged_once():
     assert np.mean(radius < 0.1) > 0.5
 
 
-@pytest.mark.parametrize("expr", ["exp(50*x)", "exp(100*x)", "exp(700*x)"])
+@pytest.mark.parametrize("expr", ["exp(50*x)", "exp(100*x)", "exp(700*x)", "1e-200+exp(-x/0.002)"])
 def test_steep_exponentials_end_with_a_status_not_an_error(expr):
     """Finite, positive densities whose solves break down (a wild iterate, a singular LU factor): a status, an
     exit code and a finite report, never an InputError or a SciPy traceback."""

@@ -53,6 +53,10 @@ __all__ = ["differences", "controls", "screen", "monotone_sum", "gauss_points", 
 #: grids with fewer vertices than this run the serial kernels (Problem.evaluate) and their solves on one thread
 SERIAL_BELOW = 40_000
 
+#: a face steepness of at least this is the steep limit of the blend (delta0 = face_delta0 to 1e-100 relative,
+#: no derivative through it); the products of the derivative could overflow beyond it
+STEEP_LIMIT = 1e100
+
 _JIT = {"cache": True, "nogil": True}
 
 
@@ -515,7 +519,13 @@ def _blend(rho, screened, values, shape, delta0_in, delta0_face, steepness2, cen
             D = D / half / c  # relative to the point value first: c * c underflows for a density of 1e-170
             Dk[k] = D
             steep = steep + 0.75 * D * D
-        steep_limit = not steep < 1e300  # overflowed (a point value 1e-200 beside Gauss values 1e-4): the limit
+        # beyond STEEP_LIMIT (a point value of 1e-200 beside Gauss values of 1e-60) delta0 is face_delta0 to 1e-100,
+        # with no derivative through it: its products would overflow to inf and meet a zero (NaN)
+        mc = mu / c
+        # (also where the point value is negligible against the mean, 1e-200 of it: the mean is taken as it is)
+        steep_limit = not (steep < STEEP_LIMIT and mc < 1e200)
+        if steep_limit:
+            steep = 0.0
         e = delta0_face if steep_limit else delta0_in - spread * steep / (steep + steepness2)
         delta = 1.0 - c / mu
         # the limiter g = delta^5 / (delta^4 + delta0^4), its derivatives in delta and delta0
@@ -524,20 +534,24 @@ def _blend(rho, screened, values, shape, delta0_in, delta0_face, steepness2, cen
         den = d4 + e4
         g = delta * d4 / den
         dg = d4 * (d4 + 5 * e4) / (den * den)
-        E = 0.0 if steep_limit else mu * (-4.0 * e**3.0 * delta * d4 / (den * den)) * (
+        # d g / d steep through delta0, and the mean over the point value: the steepness's products in forms that
+        # stay finite below STEEP_LIMIT (D_k and mean / c are then at most about 1e50)
+        K = 0.0 if steep_limit else (-4.0 * e**3.0 * delta * d4 / (den * den)) * (
             -spread * steepness2 / ((steep + steepness2) * (steep + steepness2)))
+        if steep_limit:
+            mc = 0.0
         rho[screened[r]] = c + g * mu
         centre[r] = c
         mean[r] = mu
         delta0[r] = e
-        a_c[r] = 1.0 - dg - (0.0 if steep_limit else E * 2.0 * steep / c)
+        a_c[r] = 1.0 - dg - 2.0 * K * steep * mc
         w = (g + dg * c / mu) / q
         for j in range(q):
             ds = 0.0
             if not steep_limit:
                 for k in range(d):
                     ds = ds + (Dk[k] if (j >> (d - 1 - k)) & 1 else -Dk[k])
-            W[j, r] = w + E * (1.5 * ds / c / half)
+            W[j, r] = w + K * mc * (1.5 * ds / half)
         if abs(delta) > e:
             averaged += 1
     return averaged

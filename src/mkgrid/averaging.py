@@ -88,6 +88,8 @@ GRADIENT_STEP = 1.0 / 256
 
 #: relative change of the density across a face's half cell at which delta0 is half-way to face_delta0
 FACE_STEEPNESS = 0.05
+#: the compiled blend's steep limit (:data:`mkgrid._evaluate.STEEP_LIMIT`), kept equal here without importing numba
+_STEEP_LIMIT = 1e100
 
 
 def _bounds(density) -> tuple[np.ndarray, np.ndarray]:
@@ -453,7 +455,11 @@ class DualCellAverage:
         then depends on the potential only through :math:`x'_i` and :math:`\bar H_i`, whose derivatives the
         Newton matrix holds; through the neighbour's moved vertex it reached the potential two vertices in along
         the normal, outside the stencil, and Newton converged linearly (Example 3 at 32^2: rate 0.06, 5 fine
-        steps instead of 3).
+        steps; 4 with this, quadratic at the end).  The limitation: a layer at the face thinner than the distance
+        to the nearest Gauss node (a tenth of the moved cell) reads as flat (``1 + 0.3 exp(-x/0.001)`` at 16^2:
+        vertex error 3.6e-3, 3.3e-4 with the neighbour's estimate; either way a sub-cell layer).  The point value
+        against the half cell's mean would see it but not its direction: it broke the z-independence of the 2-D
+        grids (tried and dropped, docs/method.md).
         """
         d = self.grid.dim
         idx = np.unravel_index(screened, self.grid.shape)
@@ -464,7 +470,8 @@ class DualCellAverage:
             face = (idx[k] == 0) | (idx[k] == self.grid.cells[k])
             D = np.where(face, (sign[:, k] @ values) / 2 ** (d - 1) / centre, 0.0)  # relative: centre**2 underflows
             steep = steep + 0.75 * D * D
-            dsteep = dsteep + sign[:, k, None] * (1.5 * D / centre / 2 ** (d - 1))
+            # times c: d steep / d value_q is this over c, and the blend multiplies by the mean (mean / c kept apart)
+            dsteep = dsteep + sign[:, k, None] * (1.5 * D / 2 ** (d - 1))
         return steep, dsteep
 
     def _blend_numpy(self, rho: np.ndarray, screened: np.ndarray, values: np.ndarray):
@@ -483,21 +490,25 @@ class DualCellAverage:
             steep, dsteep = self._face_steepness(screened, c, v)
         s2 = FACE_STEEPNESS**2
         spread = self.delta0 - self.face_delta0
-        # an overflowing steepness (a point value 1e-200 beside Gauss values 1e-4) is the steep limit: face_delta0,
-        # no derivative through it
-        limit = ~(steep < 1e300)
-        steep, dsteep = np.where(limit, 0.0, steep), np.where(limit, 0.0, dsteep)
+        # beyond the steep limit (a point value 1e-200 beside Gauss values 1e-60): face_delta0, no derivative
+        # through it (its products would overflow to inf and meet a zero)
+        with np.errstate(over="ignore"):
+            mc = m / c
+        # (also where the point value is negligible against the mean, 1e-200 of it: the mean is taken as it is)
+        limit = ~((steep < _STEEP_LIMIT) & (mc < 1e200))
+        steep, dsteep, mc = np.where(limit, 0.0, steep), np.where(limit, 0.0, dsteep), np.where(limit, 0.0, mc)
         delta0 = np.where(limit, self.face_delta0, self.delta0 - spread * steep / (steep + s2))
         delta = 1.0 - c / m
         g, dg = _limiter(delta, delta0)
         d4, e4 = delta**4, delta0**4
         den = d4 + e4
-        # dg/d delta0 times d delta0 / d steepness, times the mean: the face's steepness term
-        E = m * (-4.0 * delta0**3 * delta * d4 / (den * den)) * (-spread * s2 / ((steep + s2) * (steep + s2)))
-        E[limit] = 0.0
+        # dg/d delta0 times d delta0 / d steepness: the face's steepness term; with the mean over the point value
+        # in forms that stay finite below the limit
+        K = (-4.0 * delta0**3 * delta * d4 / (den * den)) * (-spread * s2 / ((steep + s2) * (steep + s2)))
+        K[limit] = 0.0
         value = c + g * m
-        a_c = 1.0 - dg - E * 2.0 * steep / c
-        W = (g + dg * c / m) / 2**d + E * dsteep
+        a_c = 1.0 - dg - 2.0 * K * steep * mc
+        W = (g + dg * c / m) / 2**d + K * mc * dsteep
         value[bad], a_c[bad], W[:, bad] = 0.0, 0.0, 0.0
         rho.reshape(-1)[screened] = value
         averaged = int(np.sum(~bad & (np.abs(delta) > delta0)))

@@ -331,15 +331,17 @@ def gauss_legendre_mass(fn, dim, *, breakpoints=None, rtol=1e-8, order=10, start
         rounds += 1
 
 def _positive_number(value) -> bool:
-    """Whether ``value`` is a real number (not a bool), finite and > 0."""
+    """Whether ``value`` is a real number (not a bool; a 0-d array of one too), finite and > 0."""
+    if isinstance(value, np.ndarray) and value.ndim == 0 and value.dtype.kind in "iuf":
+        value = value.item()
     return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_)) and \
         math.isfinite(float(value)) and float(value) > 0
 
 
 def _breakpoints(breakpoints, dim: int) -> tuple:
     """Per axis a tuple of finite coordinates where the density is not smooth (``None``: none), checked."""
-    if breakpoints is None:
-        return ((),) * dim
+    if breakpoints is None or (hasattr(breakpoints, "__len__") and len(breakpoints) == 0):
+        return ((),) * dim  # none (an empty sequence, as before these checks)
     try:
         axes = [tuple(float(b) for b in axis) for axis in breakpoints]
     except (TypeError, ValueError):
@@ -403,7 +405,7 @@ class Density:
         if name is not None and not isinstance(name, str):
             raise InputError(f"density name must be a string, got {name!r}")
         for label, value in (("scale", scale), ("mass_rtol", mass_rtol), ("known_mass", known_mass)):
-            if value is not None and not _positive_number(value):
+            if (value is not None or label != "known_mass") and not _positive_number(value):
                 raise InputError(f"density {label} must be a finite number > 0, got {value!r}")
         if not isinstance(thread_safe, (bool, np.bool_)):
             raise InputError(f"density thread_safe must be True or False, got {thread_safe!r}")

@@ -44,8 +44,9 @@ __all__ = ["ErrorEstimate", "estimate_error"]
 class ErrorEstimate:
     """Estimated maximum vertex error (physical units) and the cells per axis of the coarse grid it came from.
 
-    ``axis_errors`` holds the estimate of each coordinate's error (``error`` is their largest): on cells of
-    unequal widths the error is a fraction of the cell along its own axis (:meth:`in_cells`).
+    ``axis_errors`` holds the estimate of each coordinate's error (``error`` is their largest, or, where a loose
+    tolerance adds its iteration error, the largest discretisation error plus the largest iteration error): on
+    cells of unequal widths the error is a fraction of the cell along its own axis (:meth:`in_cells`).
     """
 
     error: float

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields, replace
 
 import numpy as np
@@ -14,9 +15,11 @@ __all__ = ["NewtonOptions", "ThesisOptions", "METHODS", "default_tol", "make_opt
 
 def _check_positive(name, value, *, integer=False):
     number = (int, np.integer) if integer else (int, float, np.floating, np.integer)
-    # an int too large for a float (maxiter=10**30) is refused here, not by np.isfinite's TypeError
-    if isinstance(value, bool) or not isinstance(value, number) or not (-1e300 < value < 1e300) or \
-            not np.isfinite(float(value)) or value <= 0:
+    # NumPy scalars as Python numbers (a float32 compared with 1e300 overflows); an int too large for a float
+    # (maxiter=10**400) is refused here, not by float()'s OverflowError
+    plain = value.item() if isinstance(value, np.generic) else value
+    if isinstance(value, bool) or not isinstance(value, number) or not (-1e300 < plain < 1e300) or \
+            not math.isfinite(float(plain)) or plain <= 0:
         kind = "an integer" if integer else "a number"
         raise InputError(f"option {name} must be {kind} > 0, got {value!r}")
 

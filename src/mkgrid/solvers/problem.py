@@ -126,11 +126,17 @@ class Problem:
         if not ok:
             self._not_positive(rho, vertices, dual)
         f = 1.0 / rho
-        if _evaluate is not None:
-            # the field's Hessian is not kept (nothing reads it: 72 bytes per vertex and evaluation in 3-D)
-            field = _evaluate.controls(diag, cp, cm, f, hessian=False, parallel=not self._serial)
-        else:
-            field = optimal_controls(diag, cp, cm, f)
+        try:
+            if _evaluate is not None:
+                # the field's Hessian is not kept (nothing reads it: 72 bytes per vertex and evaluation in 3-D)
+                field = _evaluate.controls(diag, cp, cm, f, hessian=False, parallel=not self._serial)
+            else:
+                field = optimal_controls(diag, cp, cm, f)
+        except ZeroDivisionError:
+            # second differences of 1e90 beside a density of 1e-200 (a step of a wildly ill-conditioned Newton
+            # matrix): the iterate's fault, and the line search shortens the step (a traceback before 2026-12-14)
+            raise NonFiniteIterate("the optimal controls of the iterate could not be formed (a division by zero: "
+                                   f"second differences up to {float(np.max(np.abs(diag))):.3g})") from None
         self.timer.controls += time.perf_counter() - t
         return State(v, vertices, field, rho, dual)
 

@@ -237,7 +237,8 @@ class GridResult:
             "linear_solver": self.linear_solver, "linear_iterations": self.linear_iterations,
             "peak_memory_mib": self.peak_memory_mib,
             **(self.estimate.as_dict() if self.estimate is not None else
-               {"estimated_error": None, "estimate_coarse_n": None, "estimate_coarse_cells": None}),
+               {"estimated_error": None, "estimate_coarse_n": None, "estimate_coarse_cells": None,
+                "estimate_axis_errors": None}),
             "under_resolved": self.under_resolved, "cell_mass_error": self.cell_mass_error,
             "continuation_steps": self.continuation_steps,
             "quality": None if self.quality is None else self.quality.as_dict(),
