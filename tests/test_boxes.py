@@ -50,7 +50,7 @@ def test_cells_per_axis_and_spacing():
     ({"n": 8, "dim": 3, "box": ((0, 1), (0, 1))}, "box has 2 axes but dim=3"),
     ({"n": 8, "box": ((0, 1e-300), (0, 1))}, "box ((0.0, 1e-300), (0.0, 1.0)) has sides in the ratio 1e+300 : 1, so "
                                              "n=8 square cells along its shortest side make 8e+300 along axis 1; "
-                                             "give one count per axis, e.g. n=(8, 8)"),
+                                             "give one count per axis, n=(NX, NY) (cells need not be square)"),
 ])
 def test_bad_grids_are_named(kwargs, message):
     with pytest.raises(InputError, match=re.escape(message)):

@@ -126,9 +126,10 @@ class Grid:
             if int(n) <= MAX_CELLS_PER_AXIS < int(n) * ratio:  # the box's shape, not n, makes the count
                 # named as the box's shape, not as the memory of a 300-digit cell count
                 k = int(np.argmax(lengths))
+                names = ", ".join(f"N{'XYZ'[j]}" for j in range(len(box)))
                 raise InputError(f"box {box} has sides in the ratio {ratio:.3g} : 1, so n={int(n)} square cells "
                                  f"along its shortest side make {int(n) * ratio:.3g} along axis {k}; give one "
-                                 f"count per axis, e.g. n={tuple(int(n) for _ in box)}")
+                                 f"count per axis, n=({names}) (cells need not be square)")
             n_seq = [max(int(n), int(round(int(n) * L / shortest))) for L in lengths]
         for k, c in enumerate(n_seq):
             if c < 2:
