@@ -131,6 +131,13 @@ def test_newton_matrix_is_the_derivative_of_the_residual(average):
     assert err.max() < 5e-3
 
 
+def _solved_state(result):
+    """The averaged Problem of a solve's grid and density, the solve's ``v = u - |x|^2/2`` and its state."""
+    prob = Problem(result.grid, result.density, average=True)
+    v = result.potential - 0.5 * np.sum(result.grid.points**2, axis=-1)
+    return prob, v, prob.evaluate(v)
+
+
 @pytest.mark.parametrize("case", ["bump-2d", "bump-3d"])
 def test_newton_matrix_columns_are_the_derivative_at_screened_vertices(case):
     """Column by column (a unit change of the potential at one vertex), where the control correction is largest.
@@ -147,9 +154,7 @@ def test_newton_matrix_columns_are_the_derivative_at_screened_vertices(case):
     else:
         r = mkgrid.solve("1 + 20*exp(-((x-0.5)**2 + (y-0.45)**2 + (z-0.55)**2)/0.01)", n=12, dim=3)
     g = r.grid
-    prob = Problem(g, r.density, average=True)
-    v = r.potential - 0.5 * np.sum(g.points**2, axis=-1)
-    st = prob.evaluate(v)
+    prob, v, st = _solved_state(r)
     K = prob.newton_matrix(st).copy()
     rows, C = prob._linearisation(st)[1]
     off = np.abs(C[:, np.triu_indices(g.dim, 1)[0], np.triu_indices(g.dim, 1)[1]]).max(axis=-1)
@@ -188,9 +193,7 @@ def test_newton_matrix_is_the_derivative_on_the_faces(case):
     else:
         r = mkgrid.solve("1 + 8*x + 2*y*z", n=8, dim=3)
     g = r.grid
-    prob = Problem(g, r.density, average=True)
-    v = r.potential - 0.5 * np.sum(g.points**2, axis=-1)
-    st = prob.evaluate(v)
+    prob, v, st = _solved_state(r)
     assert st.dual.delta0.min() < 0.9 * prob.averager.delta0  # a steep face: its delta0 is in use
     K = prob.newton_matrix(st).copy()
     x = g.points

@@ -5,7 +5,7 @@ import importlib.util
 import numpy as np
 import pytest
 
-from mkgrid.averaging import FACE_STEEPNESS, DualCellAverage, central_hessian
+from mkgrid.averaging import FACE_STEEPNESS, POINT_LIMIT, STEEP_LIMIT, DualCellAverage, central_hessian
 from mkgrid.controls import optimal_controls
 from mkgrid.density import Density
 from mkgrid.grid import Grid
@@ -249,7 +249,7 @@ def test_blend_of_values_that_underflow_or_vanish_gives_zero_not_an_exception():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         a_rho, b_rho = rho.copy(), rho.copy()
-        a = _evaluate.blend(a_rho, rows, values, 0.3, 0.05, FACE_STEEPNESS)
+        a = _evaluate.blend(a_rho, rows, values, 0.3, 0.05, FACE_STEEPNESS, (STEEP_LIMIT, POINT_LIMIT))
         b = avg._blend_numpy(b_rho, rows, values)
     assert np.all(np.isfinite(a_rho)) and np.array_equal(a_rho == 0, b_rho == 0)
     assert list(np.flatnonzero(a_rho.reshape(-1) == 0)) == [2]  # the zero mean

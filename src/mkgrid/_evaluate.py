@@ -53,10 +53,6 @@ __all__ = ["differences", "controls", "screen", "monotone_sum", "gauss_points", 
 #: grids with fewer vertices than this run the serial kernels (Problem.evaluate) and their solves on one thread
 SERIAL_BELOW = 40_000
 
-#: a face steepness of at least this is the steep limit of the blend (delta0 = face_delta0 to 1e-100 relative,
-#: no derivative through it); the products of the derivative could overflow beyond it
-STEEP_LIMIT = 1e100
-
 _JIT = {"cache": True, "nogil": True}
 
 
@@ -481,7 +477,8 @@ def inside(points: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> bool:
 
 
 @njit(**_JIT)
-def _blend(rho, screened, values, shape, delta0_in, delta0_face, steepness2, centre, mean, delta0, a_c, W):
+def _blend(rho, screened, values, shape, delta0_in, delta0_face, steepness2, steep_limit_at, point_limit_at, centre,
+           mean, delta0, a_c, W):
     q = values.shape[0]
     d = shape.size
     half = q // 2
@@ -519,11 +516,9 @@ def _blend(rho, screened, values, shape, delta0_in, delta0_face, steepness2, cen
             D = D / half / c  # relative to the point value first: c * c underflows for a density of 1e-170
             Dk[k] = D
             steep = steep + 0.75 * D * D
-        # beyond STEEP_LIMIT (a point value of 1e-200 beside Gauss values of 1e-60) delta0 is face_delta0 to 1e-100,
-        # with no derivative through it: its products would overflow to inf and meet a zero (NaN)
+        # the steep limit (averaging.STEEP_LIMIT, POINT_LIMIT): delta0 = face_delta0, no derivative through it
         mc = mu / c
-        # (also where the point value is negligible against the mean, 1e-200 of it: the mean is taken as it is)
-        steep_limit = not (steep < STEEP_LIMIT and mc < 1e200)
+        steep_limit = not (steep < steep_limit_at and mc < point_limit_at)
         if steep_limit:
             steep = 0.0
         e = delta0_face if steep_limit else delta0_in - spread * steep / (steep + steepness2)
@@ -535,7 +530,7 @@ def _blend(rho, screened, values, shape, delta0_in, delta0_face, steepness2, cen
         g = delta * d4 / den
         dg = d4 * (d4 + 5 * e4) / (den * den)
         # d g / d steep through delta0, and the mean over the point value: the steepness's products in forms that
-        # stay finite below STEEP_LIMIT (D_k and mean / c are then at most about 1e50)
+        # stay finite below the limit (D_k and mean / c are then at most about 1e50)
         K = 0.0 if steep_limit else (-4.0 * e**3.0 * delta * d4 / (den * den)) * (
             -spread * steepness2 / ((steep + steepness2) * (steep + steepness2)))
         if steep_limit:
@@ -558,11 +553,12 @@ def _blend(rho, screened, values, shape, delta0_in, delta0_face, steepness2, cen
 
 
 def blend(rho: np.ndarray, screened: np.ndarray, values: np.ndarray, delta0: float, face_delta0: float,
-          steepness: float):
+          steepness: float, limits: tuple[float, float]):
     """The blend of :class:`mkgrid.averaging.DualCellAverage` at the screened vertices, in place in ``rho``
     (C-contiguous, shaped as the grid): the Gauss mean of ``values`` (``(2**d, m)``, the density at the Gauss
     points), the point value, on a face the steepness from the Gauss values and its ``delta0``, the limiter, and the
-    weights ``(a_c, W)`` of the derivatives.
+    weights ``(a_c, W)`` of the derivatives; ``limits`` are the steepness and the mean over the point value at which
+    the steep limit is taken (:data:`mkgrid.averaging.STEEP_LIMIT`, :data:`mkgrid.averaging.POINT_LIMIT`).
 
     Returns ``averaged, centre, mean, delta0, (a_c, W)``, by the operations of the NumPy reference
     (:meth:`mkgrid.averaging.DualCellAverage._blend_numpy`).
@@ -572,7 +568,7 @@ def blend(rho: np.ndarray, screened: np.ndarray, values: np.ndarray, delta0: flo
     centre, mean, d0, a_c, W = np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(values.shape)
     shape = np.array(rho.shape, dtype=np.int64)
     averaged = _blend(rho.reshape(-1), screened, values, shape, float(delta0), float(face_delta0),
-                      float(steepness**2), centre, mean, d0, a_c, W)
+                      float(steepness**2), float(limits[0]), float(limits[1]), centre, mean, d0, a_c, W)
     return int(averaged), centre, mean, d0, (a_c, W)
 
 
@@ -761,7 +757,8 @@ def warm_up() -> None:
         monotone_rows(A, np.arange(2), A[:2], np.ones((d, d)), True)
         inside(np.zeros((2, d)), np.zeros(d), np.ones(d))
         rows = np.arange(2)
-        averaged, centre, mean, delta0, weights = blend(np.ones(v.shape), rows, np.ones((2**d, 2)), 0.3, 0.05, 0.05)
+        averaged, centre, mean, delta0, weights = blend(np.ones(v.shape), rows, np.ones((2**d, 2)), 0.3, 0.05, 0.05,
+                                                        (1e100, 1e200))
         frozen = np.full(d, 0.5)
         frozen.flags.writeable = False  # Grid.spacing is read-only: numba compiles that variant apart
         for h in (np.full(d, 0.5), frozen):

@@ -88,8 +88,11 @@ GRADIENT_STEP = 1.0 / 256
 
 #: relative change of the density across a face's half cell at which delta0 is half-way to face_delta0
 FACE_STEEPNESS = 0.05
-#: the compiled blend's steep limit (:data:`mkgrid._evaluate.STEEP_LIMIT`), kept equal here without importing numba
-_STEEP_LIMIT = 1e100
+#: a face steepness of at least this is the blend's steep limit: delta0 = face_delta0 (to 1e-100 relative) with no
+#: derivative through it, whose products could overflow beyond it (a point value of 1e-200 beside Gauss values 1e-60)
+STEEP_LIMIT = 1e100
+#: ... and so is a mean of at least this many times the point value (the point value negligible beside it)
+POINT_LIMIT = 1e200
 
 
 def _bounds(density) -> tuple[np.ndarray, np.ndarray]:
@@ -436,7 +439,7 @@ class DualCellAverage:
         values = extended_density(self.density, points, self._bounds, inside=gauss_inside)
         if self.compiled:
             averaged, centre, mean, delta0, weights = _evaluate.blend(
-                rho, screened, values, self.delta0, self.face_delta0, FACE_STEEPNESS)
+                rho, screened, values, self.delta0, self.face_delta0, FACE_STEEPNESS, (STEEP_LIMIT, POINT_LIMIT))
             return DualCellDensity(rho, averaged, screened, delta0, centre, mean, HS, points, weights,
                                    inside and bool(gauss_inside))
         averaged, centre, mean, delta0, weights = self._blend_numpy(rho, screened, values)
@@ -490,12 +493,10 @@ class DualCellAverage:
             steep, dsteep = self._face_steepness(screened, c, v)
         s2 = FACE_STEEPNESS**2
         spread = self.delta0 - self.face_delta0
-        # beyond the steep limit (a point value 1e-200 beside Gauss values 1e-60): face_delta0, no derivative
-        # through it (its products would overflow to inf and meet a zero)
+        # the steep limit (STEEP_LIMIT, POINT_LIMIT): face_delta0, no derivative through it
         with np.errstate(over="ignore"):
             mc = m / c
-        # (also where the point value is negligible against the mean, 1e-200 of it: the mean is taken as it is)
-        limit = ~((steep < _STEEP_LIMIT) & (mc < 1e200))
+        limit = ~((steep < STEEP_LIMIT) & (mc < POINT_LIMIT))
         steep, dsteep, mc = np.where(limit, 0.0, steep), np.where(limit, 0.0, dsteep), np.where(limit, 0.0, mc)
         delta0 = np.where(limit, self.face_delta0, self.delta0 - spread * steep / (steep + s2))
         delta = 1.0 - c / m

@@ -202,7 +202,8 @@ def _with_iteration_error(estimate, grid: Grid, density: Density, opts, out, tim
 
     problem = Problem(grid, density, timer, average=opts.average_density)
     level = SerialLevel(problem, linear_solver(opts.linear_solver, grid))
-    st = problem.evaluate(out.state.v)
+    # the finest level's last state, evaluated by the solve (a level below the finest keeps only v)
+    st = out.state if out.state.field is not None else problem.evaluate(out.state.v)
     try:
         dv, _ = level.step(st, opts, (out.kappa - st.value).reshape(-1), 1e-6)
     except ArithmeticError as exc:  # a linear solver failure, a non-finite iterate: the estimate is then not known

@@ -236,7 +236,7 @@ def null_space_shift(grid) -> float:
     before 2026-12-14) made that ratio :math:`3\cdot10^{-4} L^2`: on a box 1000 wide the step was mostly the shift's
     error, and Newton ended ``max_iterations`` where the unit box converged in 3 steps.
     """
-    longest = float(np.max(np.asarray(grid.spacing) * np.asarray(grid.cells)))
+    longest = float(np.max(grid.lengths))
     return NULL_SPACE_SHIFT / (longest * longest)
 
 

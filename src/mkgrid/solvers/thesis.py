@@ -148,7 +148,7 @@ def thesis_algorithm(problem: Problem, opts: ThesisOptions, v0: np.ndarray, solv
     # the thesis's lambda and step tolerance are the unit box's: on a box of longest side L the problem is the unit
     # box's with the potential scaled by L^2 (K by 1/L^2), so lambda acts as lambda / L^2 and the step is measured
     # over L^2 (before 2026-12-14, absolute: a box 1000 wide stopped at the identity after 1 iteration, converged)
-    scale = float(np.max(np.asarray(grid.spacing) * np.asarray(grid.cells))) ** 2
+    scale = float(np.max(grid.lengths)) ** 2
     st = problem.evaluate(v0)
     lam = float(opts.lam)
     history: list[IterationRecord] = []
