@@ -315,6 +315,7 @@ def test_density_called_on_points_of_the_wrong_dimension_is_named(points, messag
     ({"known_mass": 0}, "density known_mass must be a finite number > 0, got 0"),
     ({"known_mass": float("inf")}, "density known_mass must be a finite number > 0, got inf"),
     ({"known_mass": -1}, "density known_mass must be a finite number > 0, got -1"),
+    ({"known_mass": 10**400}, "density known_mass must be a finite number > 0, got 1000"),
     ({"scale": "x"}, "density scale must be a finite number > 0, got 'x'"),
     ({"mass_rtol": -1}, "density mass_rtol must be a finite number > 0, got -1"),
     ({"breakpoints": [0.5]}, "density breakpoints must be one sequence of numbers per axis (2), got [0.5]"),

@@ -334,8 +334,13 @@ def _positive_number(value) -> bool:
     """Whether ``value`` is a real number (not a bool; a 0-d array of one too), finite and > 0."""
     if isinstance(value, np.ndarray) and value.ndim == 0 and value.dtype.kind in "iuf":
         value = value.item()
-    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_)) and \
-        math.isfinite(float(value)) and float(value) > 0
+    if not isinstance(value, numbers.Real) or isinstance(value, (bool, np.bool_)):
+        return False
+    try:
+        number = float(value)
+    except OverflowError:  # an int beyond a float (10**400): not a finite number
+        return False
+    return math.isfinite(number) and number > 0
 
 
 def _breakpoints(breakpoints, dim: int) -> tuple:
